@@ -1,0 +1,1 @@
+"""The CAESAR method and its data plumbing, importable without Ray or HTTP."""

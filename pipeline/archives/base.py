@@ -1,0 +1,50 @@
+"""The archive interface that every scan reader implements, and the registry that names them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Protocol, TypeVar
+
+from schemas.scan import Scan, SequenceIndex
+
+
+class ArchiveError(ValueError):
+    """Bad or missing input in an archive; the message names the file and the problem."""
+
+
+class Archive(Protocol):
+    """A LiDAR archive on disk: sequences of frames with sensor poses."""
+
+    root: Path
+
+    def sequences(self, split: str | None = None) -> list[str]:
+        """Sequence names present on disk, optionally only those of a split ("train", "val", "test")."""
+        ...
+
+    def index(self, sequence: str) -> SequenceIndex:
+        """Frames present on disk and their world poses."""
+        ...
+
+    def load(self, sequence: str, frame: int) -> Scan:
+        """Read one scan; raises ArchiveError naming the file on bad input."""
+        ...
+
+
+A = TypeVar("A", bound=type)
+ARCHIVES: dict[str, Callable[..., Archive]] = {}
+
+
+def register_archive(name: str) -> Callable[[A], A]:
+    def add(cls: A) -> A:
+        ARCHIVES[name] = cls
+        return cls
+
+    return add
+
+
+def open_archive(dataset: str, root: str | Path, **options: object) -> Archive:
+    """Open an archive by dataset name ("kitti", "nuscenes", "folder")."""
+    if dataset not in ARCHIVES:
+        raise ValueError(f"unknown dataset {dataset!r}; valid: {', '.join(sorted(ARCHIVES))}")
+    return ARCHIVES[dataset](Path(root), **options)
