@@ -1,0 +1,195 @@
+"""The registration evaluator: register scan pairs of an archive and report RR per distance bin.
+
+Each scan is described once (a small cache serves the pairs that share it); a pair whose scans cannot be
+read becomes a row with its error instead of stopping the run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field
+from tqdm import tqdm
+
+from pipeline.archives.base import Archive, ArchiveError
+from pipeline.metrics import DISTANCE_BINS, RecallSummary, is_success, pose_errors, summarize
+from pipeline.pairs import limit_per_bin
+from pipeline.registration import (
+    Estimator,
+    FeatureExtractor,
+    Features,
+    FpfhConfig,
+    RansacConfig,
+    make_estimator,
+    make_features,
+)
+from schemas.scan import ScanPair
+
+
+@dataclass(frozen=True)
+class PairResult:
+    sequence: str
+    source: int
+    target: int
+    distance_m: float | None
+    rre_deg: float | None  # None without ground truth or when the pair failed to load
+    rte_m: float | None
+    success: bool | None
+    seconds: float  # registration time (features + estimator) for this pair
+    n_inliers: int | None
+    T_target_source: list[float] | None  # the estimate, 16 numbers row-major
+    error: str | None = None  # why the pair could not be registered
+
+
+@dataclass(frozen=True)
+class EvalReport:
+    pairs: tuple[PairResult, ...]
+    summary: RecallSummary
+    n_errors: int  # pairs left out of the summary because a scan could not be read
+    config: dict[str, object]
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "summary": asdict(self.summary) | {"n_errors": self.n_errors},
+            "config": self.config,
+            "pairs": [asdict(p) for p in self.pairs],
+        }
+
+
+class _FeatureCache:
+    """Features of recently used scans, least recently used evicted first."""
+
+    def __init__(self, archive: Archive, extractor: FeatureExtractor, size: int) -> None:
+        self.archive, self.extractor, self.size = archive, extractor, size
+        self._items: OrderedDict[tuple[str, int], tuple[Features, float]] = OrderedDict()
+
+    def get(self, sequence: str, frame: int) -> tuple[Features, float]:
+        """(features, seconds spent describing) of one scan; raises ArchiveError on bad input."""
+        key = (sequence, frame)
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key][0], 0.0
+        scan = self.archive.load(sequence, frame)
+        start = time.perf_counter()
+        features = self.extractor(scan.points)
+        item = (features, time.perf_counter() - start)
+        self._items[key] = item
+        if len(self._items) > self.size:
+            self._items.popitem(last=False)
+        return item
+
+
+def evaluate_pairs(
+    archive: Archive,
+    pairs: Sequence[ScanPair],
+    extractor: FeatureExtractor,
+    estimator: Estimator,
+    seed: int = 0,
+    bins: Sequence[tuple[float, float]] = DISTANCE_BINS,
+    config: dict[str, object] | None = None,
+    progress: bool = True,
+    cache_size: int = 64,
+) -> EvalReport:
+    """Register every pair and summarise; pair k's estimator is seeded with ``seed + k``."""
+    cache = _FeatureCache(archive, extractor, cache_size)
+    results: dict[int, PairResult] = {}
+    # visit pairs by source frame so that scans shared by nearby pairs stay cached; report in input order
+    order = sorted(range(len(pairs)), key=lambda k: (pairs[k].sequence, pairs[k].source, pairs[k].target))
+    for k in tqdm(order, desc="registering", unit="pair", disable=not progress):
+        results[k] = _register(cache, estimator, pairs[k], seed + k)
+    rows = tuple(results[k] for k in range(len(pairs)))
+    scored = [
+        (r.distance_m, r.success, r.rre_deg, r.rte_m)
+        for r in rows
+        if r.distance_m is not None and r.success is not None and r.rre_deg is not None and r.rte_m is not None
+    ]
+    summary = summarize(
+        [s[0] for s in scored], [s[1] for s in scored], [s[2] for s in scored], [s[3] for s in scored], bins
+    )
+    return EvalReport(rows, summary, sum(r.error is not None for r in rows), config or {})
+
+
+def _register(cache: _FeatureCache, estimator: Estimator, pair: ScanPair, seed: int) -> PairResult:
+    try:
+        source, t_src = cache.get(pair.sequence, pair.source)
+        target, t_tgt = cache.get(pair.sequence, pair.target)
+    except ArchiveError as error:
+        return PairResult(
+            pair.sequence, pair.source, pair.target, pair.distance_m, None, None, None, 0.0, None, None, str(error)
+        )
+    result = estimator(source, target, seed)
+    rre = rte = success = None
+    if pair.T_target_source is not None:
+        rre, rte = pose_errors(result.T_target_source, pair.T_target_source)
+        success = is_success(rre, rte)
+    return PairResult(
+        pair.sequence,
+        pair.source,
+        pair.target,
+        pair.distance_m,
+        rre,
+        rte,
+        success,
+        t_src + t_tgt + result.seconds,
+        result.n_inliers,
+        [float(v) for v in result.T_target_source.ravel()],
+    )
+
+
+def write_report(report: EvalReport, path: str | Path) -> None:
+    """Write the report as JSON (tmp + replace, so a reader never sees half a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(report.to_json(), indent=1, allow_nan=False))
+    tmp.replace(path)
+
+
+def format_recall_table(summary: RecallSummary, title: str = "") -> str:
+    """A plain-text table: RR per bin, mRR, mean RRE / RTE over successes."""
+
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:5.1f}"
+
+    head = " ".join(f"{b.label:>9}" for b in summary.per_bin)
+    rows = " ".join(f"{pct(b.rr):>9}" for b in summary.per_bin)
+    counts = " ".join(f"{b.n_pairs:>9}" for b in summary.per_bin)
+    rre = "-" if summary.mean_rre_deg is None else f"{summary.mean_rre_deg:.2f}"
+    rte = "-" if summary.mean_rte_m is None else f"{summary.mean_rte_m:.3f}"
+    lines = [
+        title,
+        f"{'':>10} {'mRR':>6} {head}",
+        f"{'RR %':>10} {pct(summary.mrr):>6} {rows}",
+        f"{'pairs':>10} {summary.n_pairs:>6} {counts}",
+        f"mean RRE {rre} deg, mean RTE {rte} m over successful pairs",
+    ]
+    return "\n".join(line for line in lines if line)
+
+
+class EvalConfig(BaseModel):
+    """What `caesar eval` runs: features, estimator, and how many pairs."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    features: str = Field("fpfh", description="feature extractor name (pipeline.registration.FEATURES)")
+    estimator: str = Field("ransac", description="estimator name (pipeline.registration.ESTIMATORS)")
+    fpfh: FpfhConfig = FpfhConfig()
+    ransac: RansacConfig = RansacConfig()
+    max_pairs_per_bin: int | None = Field(None, ge=1, description="evenly subsample each bin (quick runs)")
+    seed: int = 0
+
+
+def run_evaluation(
+    archive: Archive, pairs: Sequence[ScanPair], config: EvalConfig, progress: bool = True
+) -> EvalReport:
+    """Build the named extractor and estimator and evaluate (optionally subsampled) pairs."""
+    extractor = make_features(config.features, config=config.fpfh)
+    estimator = make_estimator(config.estimator, config=config.ransac)
+    if config.max_pairs_per_bin is not None:
+        pairs = limit_per_bin(pairs, config.max_pairs_per_bin)
+    meta = {"archive": type(archive).__name__, "root": str(archive.root)} | config.model_dump()
+    return evaluate_pairs(archive, pairs, extractor, estimator, seed=config.seed, config=meta, progress=progress)

@@ -1,0 +1,158 @@
+"""Registration metrics of the EYOC / CAESAR protocol (Table 1) and correspondence diagnostics."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.geometry import transform_points
+
+# Distance bins [low, high) in metres between the two LiDAR positions.
+DISTANCE_BINS: tuple[tuple[float, float], ...] = ((5, 10), (10, 20), (20, 30), (30, 40), (40, 50))
+RRE_MAX_DEG = 5.0
+RTE_MAX_M = 2.0
+
+
+def rre_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """Relative rotation error arccos((trace(R_est^T R_gt) - 1) / 2) in degrees."""
+    cos = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def rte_m(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Relative translation error ||t_est - t_gt|| in metres."""
+    return float(np.linalg.norm(np.asarray(t_est) - np.asarray(t_gt)))
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(RRE deg, RTE m) of an estimated 4x4 pose against the ground truth."""
+    return rre_deg(T_est[:3, :3], T_gt[:3, :3]), rte_m(T_est[:3, 3], T_gt[:3, 3])
+
+
+def is_success(rre: float, rte: float, rre_max_deg: float = RRE_MAX_DEG, rte_max_m: float = RTE_MAX_M) -> bool:
+    """A pair succeeds when RRE < 5 deg and RTE < 2 m."""
+    return bool(rre < rre_max_deg and rte < rte_max_m)
+
+
+def bin_label(low: float, high: float) -> str:
+    return f"[{low:g},{high:g})"
+
+
+def bin_of(distance_m: float, bins: Sequence[tuple[float, float]] = DISTANCE_BINS) -> str | None:
+    """The label of the bin holding a distance, or None outside every bin."""
+    for low, high in bins:
+        if low <= distance_m < high:
+            return bin_label(low, high)
+    return None
+
+
+@dataclass(frozen=True)
+class BinRecall:
+    label: str
+    n_pairs: int
+    rr: float | None  # success rate in [0, 1]; None for an empty bin
+
+
+@dataclass(frozen=True)
+class RecallSummary:
+    n_pairs: int
+    rr: float | None  # success rate over all pairs
+    mrr: float | None  # mean of RR over the non-empty bins
+    per_bin: tuple[BinRecall, ...]
+    mean_rre_deg: float | None  # over successful pairs only
+    mean_rte_m: float | None  # over successful pairs only
+    empty_bins: tuple[str, ...]  # bins without pairs, left out of mRR
+
+
+def summarize(
+    distances_m: Sequence[float],
+    success: Sequence[bool],
+    rre: Sequence[float],
+    rte: Sequence[float],
+    bins: Sequence[tuple[float, float]] = DISTANCE_BINS,
+) -> RecallSummary:
+    """RR per bin, mRR and mean errors over successes.
+
+    mRR averages the bins that hold pairs; an empty bin is listed in ``empty_bins`` rather than counted as 0.
+    """
+    d = np.asarray(distances_m, dtype=np.float64)
+    ok = np.asarray(success, dtype=bool)
+    per_bin = []
+    for low, high in bins:
+        in_bin = (d >= low) & (d < high)
+        n = int(in_bin.sum())
+        per_bin.append(BinRecall(bin_label(low, high), n, float(ok[in_bin].mean()) if n else None))
+    filled = [b.rr for b in per_bin if b.rr is not None]
+    rre_ok = np.asarray(rre, dtype=np.float64)[ok]
+    rte_ok = np.asarray(rte, dtype=np.float64)[ok]
+    return RecallSummary(
+        n_pairs=len(ok),
+        rr=float(ok.mean()) if len(ok) else None,
+        mrr=float(np.mean(filled)) if filled else None,
+        per_bin=tuple(per_bin),
+        mean_rre_deg=float(rre_ok.mean()) if len(rre_ok) else None,
+        mean_rte_m=float(rte_ok.mean()) if len(rte_ok) else None,
+        empty_bins=tuple(b.label for b in per_bin if b.rr is None),
+    )
+
+
+def inlier_ratio(
+    points_src: np.ndarray,
+    points_tgt: np.ndarray,
+    idx_src: np.ndarray,
+    idx_tgt: np.ndarray,
+    T_target_source: np.ndarray,
+    threshold_m: float = 0.6,
+) -> float:
+    """Fraction of correspondences (idx_src[i], idx_tgt[i]) closer than ``threshold_m`` under the pose.
+
+    0.6 m is the KITTI inlier threshold of SC2-PCR and the usual outdoor choice. An empty set has ratio 0.
+    """
+    if len(idx_src) != len(idx_tgt):
+        raise ValueError(f"idx_src has {len(idx_src)} entries but idx_tgt has {len(idx_tgt)}")
+    if len(idx_src) == 0:
+        return 0.0
+    residual = transform_points(T_target_source, points_src[idx_src].astype(np.float64)) - points_tgt[idx_tgt]
+    return float(np.mean(np.linalg.norm(residual, axis=1) < threshold_m))
+
+
+def feature_match_recall(
+    points_src: np.ndarray,
+    points_tgt: np.ndarray,
+    feats_src: np.ndarray,
+    feats_tgt: np.ndarray,
+    T_target_source: np.ndarray,
+    ks: Sequence[int] = (1, 5),
+    tau_m: float = 0.3,
+) -> dict[int, float]:
+    """rho_K: share of overlapping source points whose true match is among their K feature-space neighbours.
+
+    The overlap region holds the source points with a target point within ``tau_m`` under the ground truth;
+    for each, a hit means one of its K nearest target features lies within ``tau_m`` of the transformed point
+    (the paper's supplement, eq. rho_K). Features are compared by Euclidean distance.
+    """
+    src_in_tgt = transform_points(T_target_source, points_src.astype(np.float64))
+    tree = cKDTree(points_tgt)
+    near, _ = tree.query(src_in_tgt, k=1, distance_upper_bound=tau_m)
+    overlap = np.flatnonzero(np.isfinite(near))
+    if len(overlap) == 0:
+        return {k: 0.0 for k in ks}
+    k_max = max(ks)
+    if len(feats_tgt) < k_max:
+        raise ValueError(f"top-{k_max} recall needs at least {k_max} target features, got {len(feats_tgt)}")
+    f_src = feats_src[overlap].astype(np.float64)
+    f_tgt = feats_tgt.astype(np.float64)
+    # squared feature distances, chunked over source points
+    topk = np.empty((len(overlap), k_max), dtype=np.int64)
+    for start in range(0, len(overlap), 4096):
+        chunk = f_src[start : start + 4096]
+        d2 = (chunk**2).sum(1, keepdims=True) - 2 * chunk @ f_tgt.T + (f_tgt**2).sum(1)[None]
+        part = np.argpartition(d2, kth=k_max - 1, axis=1)[:, :k_max]
+        order = np.take_along_axis(d2, part, axis=1).argsort(axis=1)
+        topk[start : start + 4096] = np.take_along_axis(part, order, axis=1)
+    dist = np.linalg.norm(points_tgt[topk].astype(np.float64) - src_in_tgt[overlap][:, None, :], axis=2)
+    hit = dist < tau_m
+    return {k: float(hit[:, :k].any(axis=1).mean()) for k in ks}

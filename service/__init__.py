@@ -1,0 +1,1 @@
+"""The user-facing edge: the ``caesar`` CLI (and, later, the FastAPI service)."""

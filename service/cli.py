@@ -1,0 +1,154 @@
+"""The ``caesar`` command line: one Typer app, heavy imports inside the commands."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+if TYPE_CHECKING:
+    from pipeline.archives.base import Archive
+
+app = typer.Typer(name="caesar", no_args_is_help=True, add_completion=False, help="CAESAR pseudo-label service")
+
+
+class Dataset(str, Enum):
+    kitti = "kitti"
+    nuscenes = "nuscenes"
+    folder = "folder"
+
+
+class Protocol(str, Enum):
+    eval = "eval"
+    train = "train"
+
+
+DatasetOpt = Annotated[Dataset, typer.Option(help="archive layout")]
+RootOpt = Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root folder")]
+SequencesOpt = Annotated[
+    str | None, typer.Option(help="comma-separated sequences (KITTI numbers or nuScenes scene names)")
+]
+SplitOpt = Annotated[str, typer.Option(help="split used when --sequences is not given: train, val or test")]
+SeedOpt = Annotated[int, typer.Option(help="random seed (pairs and estimator)")]
+
+
+def _open(dataset: Dataset, root: Path) -> Archive:
+    from pipeline.archives import ArchiveError, open_archive
+
+    try:
+        return open_archive(dataset.value, root)
+    except ArchiveError as error:
+        raise typer.BadParameter(str(error), param_hint="--root") from None
+
+
+def _sequences(archive: Archive, sequences: str | None, split: str) -> list[str]:
+    if sequences:
+        return [s.strip() for s in sequences.split(",") if s.strip()]
+    found = archive.sequences(split)
+    if not found:
+        raise typer.BadParameter(f"no sequences of split {split!r} under {archive.root}", param_hint="--split")
+    return found
+
+
+@app.command()
+def pairs(
+    dataset: DatasetOpt = Dataset.kitti,
+    root: RootOpt = Path("."),
+    out: Annotated[Path, typer.Option(help="CSV file to write")] = Path("pairs.csv"),
+    sequences: SequencesOpt = None,
+    split: SplitOpt = "test",
+    protocol: Annotated[Protocol, typer.Option(help="eval: distance bins; train: intervals 1..I_max")] = Protocol.eval,
+    i_max: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 1,
+    overlap: Annotated[bool, typer.Option(help="also estimate each pair's overlap (reads both scans)")] = False,
+    seed: SeedOpt = 0,
+) -> None:
+    """Write scan pairs with their ground-truth relative pose T_target_source, distance and overlap."""
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from pipeline.geometry import overlap_ratio
+    from pipeline.pairs import pairs_of_archive, write_pairs_csv
+
+    archive = _open(dataset, root)
+    found = pairs_of_archive(archive, _sequences(archive, sequences, split), protocol.value, seed, i_max)
+    if overlap:
+        found = [
+            replace(
+                p,
+                overlap=overlap_ratio(
+                    archive.load(p.sequence, p.source).points,
+                    archive.load(p.sequence, p.target).points,
+                    p.T_target_source,
+                ),
+            )
+            if p.T_target_source is not None
+            else p
+            for p in tqdm(found, desc="overlap", unit="pair")
+        ]
+    write_pairs_csv(out, found)
+    typer.echo(f"wrote {len(found)} pairs to {out}")
+
+
+@app.command("eval")
+def evaluate(
+    dataset: DatasetOpt = Dataset.kitti,
+    root: RootOpt = Path("."),
+    out: Annotated[Path, typer.Option(help="JSON report to write")] = Path("report.json"),
+    sequences: SequencesOpt = None,
+    split: SplitOpt = "test",
+    pairs_file: Annotated[
+        Path | None, typer.Option("--pairs", exists=True, dir_okay=False, help="CSV with sequence,source,target")
+    ] = None,
+    features: Annotated[str, typer.Option(help="feature extractor: fpfh")] = "fpfh",
+    voxel: Annotated[float, typer.Option(min=0.01, help="voxel size (m) of the features")] = 0.3,
+    estimator: Annotated[str, typer.Option(help="estimator: ransac")] = "ransac",
+    max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations at most")] = 4_000_000,
+    max_pairs_per_bin: Annotated[int | None, typer.Option(min=1, help="evenly subsample each bin (quick runs)")] = None,
+    seed: SeedOpt = 0,
+) -> None:
+    """Register pairs and write a JSON report with RR per distance bin and mRR."""
+    from pydantic import ValidationError
+
+    from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
+    from pipeline.pairs import attach_ground_truth, pairs_of_archive, read_pairs_csv
+    from pipeline.registration import ESTIMATORS, FEATURES, FpfhConfig, RansacConfig
+
+    _known(features, FEATURES, "--features")
+    _known(estimator, ESTIMATORS, "--estimator")
+    try:
+        config = EvalConfig(
+            features=features,
+            estimator=estimator,
+            fpfh=FpfhConfig(voxel_m=voxel, normal_radius_m=3 * voxel, feature_radius_m=5 * voxel),
+            ransac=RansacConfig(max_iterations=max_iterations),
+            max_pairs_per_bin=max_pairs_per_bin,
+            seed=seed,
+        )
+    except ValidationError as error:
+        raise typer.BadParameter(str(error)) from None
+    archive = _open(dataset, root)
+    if pairs_file is not None:
+        try:
+            chosen = attach_ground_truth(archive, read_pairs_csv(pairs_file))
+        except ValueError as error:
+            raise typer.BadParameter(str(error), param_hint="--pairs") from None
+    else:
+        chosen = pairs_of_archive(archive, _sequences(archive, sequences, split), "eval", seed)
+    report = run_evaluation(archive, chosen, config)
+    write_report(report, out)
+    typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}"))
+    if report.n_errors:
+        typer.echo(f"{report.n_errors} pair(s) could not be read; see 'error' in {out}")
+    typer.echo(f"report: {out}")
+
+
+def _known(name: str, registry: dict, option: str) -> None:
+    if name not in registry:
+        raise typer.BadParameter(f"unknown {name!r}; valid: {', '.join(sorted(registry))}", param_hint=option)
+
+
+def main() -> None:
+    app()
