@@ -16,4 +16,3 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.fail(f"real LiDAR samples not found at {SHARED_DATA} (set CAESAR_SHARED_DATA)")
     return SHARED_DATA
-

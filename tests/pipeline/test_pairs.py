@@ -31,7 +31,9 @@ def test_ground_truth_maps_source_into_target():
     assert pair.T_target_source is not None and pair.distance_m is not None
     p_source = np.array([[1.0, 2.0, 0.5]])
     world = transform_points(index.pose_of(3), p_source)
-    np.testing.assert_allclose(transform_points(pair.T_target_source, p_source), transform_points(invert(index.pose_of(17)), world))
+    np.testing.assert_allclose(
+        transform_points(pair.T_target_source, p_source), transform_points(invert(index.pose_of(17)), world)
+    )
     assert pair.distance_m == pytest.approx(14.0, abs=0.01)
 
 
