@@ -30,7 +30,9 @@ class Scan:
     def __post_init__(self) -> None:
         n = len(self.points)
         if self.points.shape != (n, 3) or self.points.dtype != np.float32:
-            raise ValueError(f"{self.scan_id}: points must be (N, 3) float32, got {self.points.shape} {self.points.dtype}")
+            raise ValueError(
+                f"{self.scan_id}: points must be (N, 3) float32, got {self.points.shape} {self.points.dtype}"
+            )
         if self.intensity.shape != (n,):
             raise ValueError(f"{self.scan_id}: intensity must be ({n},), got {self.intensity.shape}")
         if self.labels is not None and self.labels.shape != (n,):

@@ -1,0 +1,164 @@
+"""Folder archives: a fleet's own scans as ``.bin``, ``.ply`` or ``.pcd`` files plus a poses file.
+
+Layout: either ROOT holds the scans itself (one sequence, named after ROOT) or ROOT holds subfolders of scans
+(one sequence per subfolder). Within a sequence, frame k is the k-th scan file in natural name order, and line k of
+the poses file is its LiDAR pose T_world_sensor: KITTI style (12 numbers, row-major 3x4) or TUM
+(``timestamp tx ty tz qx qy qz qw``).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.archives.base import ArchiveError, register_archive
+from pipeline.archives.formats import (
+    Cloud,
+    bin_from_bytes,
+    content_hash,
+    finite_points,
+    pcd_from_bytes,
+    ply_from_bytes,
+    read_bytes,
+    read_kitti_poses,
+    read_tum_poses,
+)
+from schemas.scan import Scan, SequenceIndex
+
+SCAN_SUFFIXES = (".bin", ".ply", ".pcd")
+POSE_FORMATS = ("kitti", "tum")
+DEFAULT_POSES = "poses.txt"
+
+
+@register_archive("folder")
+class FolderArchive:
+    """Scans in a folder (or in subfolders, one sequence each) with optional poses.
+
+    Options: ``bin_fields`` floats per point in ``.bin`` files (default 4: x, y, z, intensity; 3: no intensity);
+    ``poses`` the poses file, relative to each sequence folder or absolute (default ``poses.txt`` when present;
+    a named file must exist); ``poses_format`` "kitti" or "tum" (default: "tum" for a ``.tum`` file, else
+    "kitti"); ``sequence`` the name of a flat folder's single sequence (default: the folder's name).
+    """
+
+    def __init__(
+        self,
+        root: Path,
+        *,
+        bin_fields: int = 4,
+        poses: str | Path | None = None,
+        poses_format: str | None = None,
+        sequence: str | None = None,
+    ) -> None:
+        self.root = Path(root)
+        if bin_fields < 3:
+            raise ValueError(f"bin_fields must be >= 3 (x, y, z first), got {bin_fields}")
+        if poses_format is not None and poses_format not in POSE_FORMATS:
+            raise ValueError(f"unknown poses_format {poses_format!r}; valid: {', '.join(POSE_FORMATS)}")
+        self.bin_fields = bin_fields
+        self.poses = poses
+        self.poses_format = poses_format
+        self._scans = _discover(self.root, sequence)
+        self._indices: dict[str, SequenceIndex] = {}
+
+    def sequences(self, split: str | None = None) -> list[str]:
+        """The sequence names; a folder archive has no splits, so ``split`` must be None."""
+        if split is not None:
+            raise ValueError(f"folder archive {self.root} has no splits; got split={split!r}, valid: None")
+        return sorted(self._scans)
+
+    def index(self, sequence: str) -> SequenceIndex:
+        """Frames 0..F-1 with poses (and TUM timestamps) when the sequence has a poses file."""
+        if sequence not in self._indices:
+            self._indices[sequence] = self._build_index(sequence)
+        return self._indices[sequence]
+
+    def load(self, sequence: str, frame: int) -> Scan:
+        """Read the ``frame``-th scan file of a sequence."""
+        paths, index = self._scan_paths(sequence), self.index(sequence)
+        if not 0 <= frame < len(paths):
+            raise ArchiveError(f"{paths[0].parent}: no frame {frame}; valid: 0..{len(paths) - 1}")
+        path = paths[frame]
+        data = read_bytes(path)
+        points, intensity = self._parse(data, path)
+        if intensity is None:
+            intensity = np.zeros(len(points), dtype=np.float32)
+        points, intensity, _, n_dropped = finite_points(points, intensity, path=path)
+        return Scan(
+            scan_id=f"{sequence}/{frame:06d}",
+            sequence=sequence,
+            frame=frame,
+            points=points,
+            intensity=intensity,
+            T_world_sensor=None if index.T_world_sensor is None else index.T_world_sensor[frame],
+            content_hash=content_hash(data),
+            timestamp_s=None if index.timestamps_s is None else float(index.timestamps_s[frame]),
+            n_nonfinite_dropped=n_dropped,
+            path=str(path),
+        )
+
+    def _scan_paths(self, sequence: str) -> list[Path]:
+        if sequence not in self._scans:
+            raise ArchiveError(f"{self.root}: no sequence {sequence!r}; valid: {', '.join(sorted(self._scans))}")
+        return self._scans[sequence]
+
+    def _parse(self, data: bytes, path: Path) -> Cloud:
+        suffix = path.suffix.lower()
+        if suffix == ".ply":
+            return ply_from_bytes(data, path)
+        if suffix == ".pcd":
+            return pcd_from_bytes(data, path)
+        cloud = bin_from_bytes(data, self.bin_fields, path)  # (N, bin_fields) float32
+        return cloud[:, :3], cloud[:, 3] if self.bin_fields > 3 else None
+
+    def _build_index(self, sequence: str) -> SequenceIndex:
+        paths = self._scan_paths(sequence)
+        frames = np.arange(len(paths), dtype=np.int64)
+        poses_path = self._poses_path(paths[0].parent)
+        if poses_path is None:
+            return SequenceIndex(sequence, frames, None)
+        timestamps, T_world_sensor = self._read_poses(poses_path)
+        if len(T_world_sensor) != len(paths):
+            raise ArchiveError(
+                f"{poses_path}: {len(T_world_sensor)} poses for {len(paths)} scans in {paths[0].parent}; "
+                "line k must be the pose of the k-th scan in natural name order"
+            )
+        return SequenceIndex(sequence, frames, T_world_sensor, timestamps)
+
+    def _poses_path(self, sequence_dir: Path) -> Path | None:
+        path = sequence_dir / (self.poses or DEFAULT_POSES)
+        if path.is_file():
+            return path
+        if self.poses is not None:
+            raise ArchiveError(f"{path}: poses file not found (poses={str(self.poses)!r})")
+        return None
+
+    def _read_poses(self, path: Path) -> tuple[np.ndarray | None, np.ndarray]:
+        """(timestamps (F,) or None, T_world_sensor (F, 4, 4)) in the configured or inferred format."""
+        fmt = self.poses_format or ("tum" if path.suffix.lower() == ".tum" else "kitti")
+        if fmt == "tum":
+            return read_tum_poses(path)
+        return None, read_kitti_poses(path)
+
+
+def _scan_files(folder: Path) -> list[Path]:
+    """Scan files of one folder in natural name order (``9.bin`` before ``10.bin``)."""
+    scans = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES]
+    return sorted(scans, key=lambda p: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)])
+
+
+def _discover(root: Path, sequence: str | None) -> dict[str, list[Path]]:
+    """Sequence name -> its scan files: ROOT itself if it holds scans, else each subfolder holding scans."""
+    if not root.is_dir():
+        raise ArchiveError(f"{root}: not a folder")
+    flat = _scan_files(root)
+    if flat:
+        return {sequence or root.resolve().name: flat}
+    nested = {d.name: _scan_files(d) for d in sorted(root.iterdir()) if d.is_dir()}
+    nested = {name: paths for name, paths in nested.items() if paths}
+    if not nested:
+        raise ArchiveError(f"{root}: no scans ({', '.join(SCAN_SUFFIXES)}) in the folder or its subfolders")
+    if sequence is not None:
+        raise ValueError(f"sequence={sequence!r} names a flat folder's sequence, but {root} holds subfolders")
+    return nested
