@@ -10,6 +10,7 @@ import typer
 
 if TYPE_CHECKING:
     from pipeline.archives.base import Archive
+    from pipeline.synth.archive import SynthConfig
 
 app = typer.Typer(name="caesar", no_args_is_help=True, add_completion=False, help="CAESAR pseudo-label service")
 
@@ -30,7 +31,10 @@ RootOpt = Annotated[Path, typer.Option(exists=True, file_okay=False, help="archi
 SequencesOpt = Annotated[
     str | None, typer.Option(help="comma-separated sequences (KITTI numbers or nuScenes scene names)")
 ]
-SplitOpt = Annotated[str, typer.Option(help="split used when --sequences is not given: train, val or test")]
+SplitOpt = Annotated[
+    str | None,
+    typer.Option(help="split used when --sequences is not given: train, val or test (default: test; folder: all)"),
+]
 SeedOpt = Annotated[int, typer.Option(help="random seed (pairs and estimator)")]
 
 
@@ -43,10 +47,15 @@ def _open(dataset: Dataset, root: Path) -> Archive:
         raise typer.BadParameter(str(error), param_hint="--root") from None
 
 
-def _sequences(archive: Archive, sequences: str | None, split: str) -> list[str]:
+def _sequences(archive: Archive, sequences: str | None, split: str | None) -> list[str]:
     if sequences:
         return [s.strip() for s in sequences.split(",") if s.strip()]
-    found = archive.sequences(split)
+    if split is None and archive.has_splits:
+        split = "test"
+    try:
+        found = archive.sequences(split)
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--split") from None
     if not found:
         raise typer.BadParameter(f"no sequences of split {split!r} under {archive.root}", param_hint="--split")
     return found
@@ -58,7 +67,7 @@ def pairs(
     root: RootOpt = Path("."),
     out: Annotated[Path, typer.Option(help="CSV file to write")] = Path("pairs.csv"),
     sequences: SequencesOpt = None,
-    split: SplitOpt = "test",
+    split: SplitOpt = None,
     protocol: Annotated[Protocol, typer.Option(help="eval: distance bins; train: intervals 1..I_max")] = Protocol.eval,
     i_max: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 1,
     overlap: Annotated[bool, typer.Option(help="also estimate each pair's overlap (reads both scans)")] = False,
@@ -98,7 +107,7 @@ def evaluate(
     root: RootOpt = Path("."),
     out: Annotated[Path, typer.Option(help="JSON report to write")] = Path("report.json"),
     sequences: SequencesOpt = None,
-    split: SplitOpt = "test",
+    split: SplitOpt = None,
     pairs_file: Annotated[
         Path | None, typer.Option("--pairs", exists=True, dir_okay=False, help="CSV with sequence,source,target")
     ] = None,
@@ -148,6 +157,72 @@ def evaluate(
 def _known(name: str, registry: dict, option: str) -> None:
     if name not in registry:
         raise typer.BadParameter(f"unknown {name!r}; valid: {', '.join(sorted(registry))}", param_hint=option)
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Option(help="folder to write kitti/ and nuscenes/ into")] = Path("data/synth"),
+    sequences: Annotated[
+        str, typer.Option(help="NAME:SPLIT:FRAMES list (10 Hz frames), e.g. 00:train:300,06:val:150,08:test:300")
+    ] = "00:train:300,06:val:150,08:test:300",
+    layouts: Annotated[str, typer.Option(help="comma-separated: kitti, nuscenes")] = "kitti,nuscenes",
+    seed: SeedOpt = 0,
+) -> None:
+    """Generate the synthetic LiDAR archive (KITTI and nuScenes layouts, SemanticKITTI labels)."""
+    from pydantic import ValidationError
+
+    from pipeline.synth.archive import SynthConfig, parse_sequences
+
+    try:
+        config = SynthConfig(
+            seed=seed, sequences=parse_sequences(sequences), layouts=tuple(s.strip() for s in layouts.split(","))
+        )
+    except (ValueError, ValidationError) as error:
+        raise typer.BadParameter(str(error)) from None
+    _synthesize(out, config)
+
+
+def _synthesize(out: Path, config: SynthConfig) -> None:
+    from tqdm import tqdm
+
+    from pipeline.synth.archive import synthesize
+
+    with tqdm(total=config.n_scans(), desc="simulating", unit="scan") as bar:
+        reports = synthesize(out, config, on_scan=lambda: bar.update())
+    for r in reports:
+        typer.echo(f"{r.layout:>9}: {r.scans} {r.lidar} scans in {r.seconds:.1f} s ({r.scans_per_s:.1f} scans/s)")
+    typer.echo(f"archive: {out}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="folder for the archive and the reports")] = Path("runs/demo"),
+    frames: Annotated[int, typer.Option(min=60, help="10 Hz frames of the synthetic test sequence")] = 160,
+    pairs_per_bin: Annotated[int, typer.Option(min=1, help="evaluation pairs per distance bin")] = 8,
+    max_iterations: Annotated[
+        int, typer.Option(min=1, help="RANSAC iterations (the protocol's is 4,000,000)")
+    ] = 1_000_000,
+    seed: SeedOpt = 0,
+) -> None:
+    """The main job on the embedded default: synthesize a test split, sample its pairs, register, report."""
+    from pipeline.archives import open_archive
+    from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
+    from pipeline.pairs import pairs_of_archive
+    from pipeline.registration import RansacConfig
+    from pipeline.synth.archive import KITTI_DIR, NUSCENES_DIR, SynthConfig, SynthSequence
+
+    config = SynthConfig(seed=seed, sequences=(SynthSequence(name="08", split="test", frames=frames),))
+    _synthesize(out / "archive", config)
+    eval_config = EvalConfig(
+        ransac=RansacConfig(max_iterations=max_iterations), max_pairs_per_bin=pairs_per_bin, seed=seed
+    )
+    for dataset, folder in (("kitti", KITTI_DIR), ("nuscenes", NUSCENES_DIR)):
+        archive = open_archive(dataset, out / "archive" / folder)
+        found = pairs_of_archive(archive, archive.sequences("test"), "eval", seed)
+        report = run_evaluation(archive, found, eval_config)
+        write_report(report, out / f"report_{dataset}.json")
+        typer.echo(format_recall_table(report.summary, f"\nFPFH + RANSAC, synthetic {dataset} test split"))
+    typer.echo(f"\nreports: {out}/report_kitti.json, {out}/report_nuscenes.json")
 
 
 def main() -> None:

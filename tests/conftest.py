@@ -16,3 +16,29 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.fail(f"real LiDAR samples not found at {SHARED_DATA} (set CAESAR_SHARED_DATA)")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def synthetic_archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small synthetic archive: test sequence 08 (70 frames, ~70 m) in both layouts, written once per run."""
+    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
+
+    out = tmp_path_factory.mktemp("synth")
+    synthesize(out, SynthConfig(seed=7, sequences=(SynthSequence(name="08", split="test", frames=70),)))
+    return out
+
+
+@pytest.fixture(scope="session")
+def koide_folder(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The real HDL-32E pair as a folder archive: frame 0 = source, frame 1 = target, poses in the target frame."""
+    import numpy as np
+
+    folder = tmp_path_factory.mktemp("koide") / "koide"
+    folder.mkdir()
+    sample = shared_data / "hdl32e_pair_koide" / "small_gicp"
+    (folder / "0_source.ply").symlink_to(sample / "source.ply")
+    (folder / "1_target.ply").symlink_to(sample / "target.ply")
+    T_target_source = np.loadtxt(sample / "T_target_source.txt")
+    rows = [T_target_source[:3].ravel(), np.eye(4)[:3].ravel()]
+    (folder / "poses.txt").write_text("".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows))
+    return folder

@@ -17,6 +17,7 @@ class Archive(Protocol):
     """A LiDAR archive on disk: sequences of frames with sensor poses."""
 
     root: Path
+    has_splits: bool  # whether sequences(split) knows train / val / test
 
     def sequences(self, split: str | None = None) -> list[str]:
         """Sequence names present on disk, optionally only those of a split ("train", "val", "test")."""

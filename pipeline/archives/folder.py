@@ -42,6 +42,8 @@ class FolderArchive:
     "kitti"); ``sequence`` the name of a flat folder's single sequence (default: the folder's name).
     """
 
+    has_splits = False
+
     def __init__(
         self,
         root: Path,

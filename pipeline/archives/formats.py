@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.archives.base import ArchiveError
 
+RIGID_TOLERANCE = 1e-3  # largest |R R^T - I| entry accepted for a calibration rotation
 INTENSITY_FIELDS = ("intensity", "scalar_intensity")  # PLY / PCD field names read as intensity
 
 # PLY property type -> numpy type code (both the PLY 1.0 names and the sized aliases).
@@ -374,4 +375,8 @@ def read_kitti_calib(path: str | Path) -> np.ndarray:
     if len(entries[key]) != 12:
         raise ArchiveError(f"{path}: {key} has {len(entries[key])} numbers, expected 12 (row-major 3x4)")
     rows = _parse_floats(" ".join(entries[key]), f"{path}: {key}").reshape(1, 3, 4)
+    R = rows[0, :, :3]
+    # a wrong Tr silently bends every pose: refuse one that is not a rotation (KITTI's are to ~1e-7)
+    if np.abs(R @ R.T - np.eye(3)).max() > RIGID_TOLERANCE or np.linalg.det(R) < 0:
+        raise ArchiveError(f"{path}: {key} is not a rigid transform (R R^T deviates from I by more than 1e-3)")
     return pose_matrices(rows[:, :, :3], rows[:, :, 3])[0]

@@ -48,6 +48,8 @@ class KittiArchive:
     Options: ``labels`` (default True) reads ``labels/XXXXXX.label`` when present, mapped to training ids.
     """
 
+    has_splits = True
+
     def __init__(self, root: Path, *, labels: bool = True) -> None:
         self.root = Path(root)
         self.labels = labels

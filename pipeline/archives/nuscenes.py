@@ -55,6 +55,8 @@ class NuScenesArchive:
     nuscenes-devkit's ``create_splits_scenes()``).
     """
 
+    has_splits = True
+
     def __init__(self, root: Path, *, version: str | None = None, split_file: str | Path | None = None) -> None:
         self.root = Path(root)
         self.tables_dir = self.root / (version or _single_version(self.root))

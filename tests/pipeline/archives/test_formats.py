@@ -273,6 +273,13 @@ def test_read_kitti_calib(tmp_path: Path, key: str) -> None:
     )
 
 
+def test_read_kitti_calib_refuses_a_non_rigid_tr(tmp_path: Path) -> None:
+    path = tmp_path / "calib.txt"
+    path.write_text("Tr: 0 -1 0 0.1 0 0 -1 0.2 1 0 0.03 0.3\n")  # third row not unit length
+    with pytest.raises(ArchiveError, match="not a rigid transform"):
+        read_kitti_calib(path)
+
+
 def test_read_kitti_calib_without_tr(tmp_path: Path) -> None:
     path = tmp_path / "calib.txt"
     path.write_text("P0: 7 0 6 0 0 7 1 0 0 0 1 0\n")

@@ -1,0 +1,86 @@
+"""The caesar CLI through Typer's runner: real archives, real files, bad input answered with exit code 2."""
+
+import csv
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from pipeline.archives import open_archive
+from service.cli import app
+
+runner = CliRunner()
+
+
+def invoke(*args: str):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def test_pairs_writes_evaluation_pairs_with_ground_truth(synthetic_archive, tmp_path):
+    out = tmp_path / "pairs.csv"
+    result = invoke("pairs", "--dataset", "kitti", "--root", synthetic_archive / "kitti", "--out", out, "--overlap")
+    assert result.exit_code == 0, result.output
+    rows = list(csv.DictReader(out.open()))
+    assert rows and {r["sequence"] for r in rows} == {"08"}
+    assert all(len(r["T_target_source"].split()) == 16 and 5 <= float(r["distance_m"]) < 50 for r in rows)
+    overlaps = [float(r["overlap"]) for r in rows]
+    assert all(0 <= o <= 1 for o in overlaps) and overlaps[0] > overlaps[-1]  # the nearest bin overlaps most
+
+
+def test_training_pairs(synthetic_archive, tmp_path):
+    out = tmp_path / "train.csv"
+    args = ("pairs", "--root", synthetic_archive / "kitti", "--out", out, "--protocol", "train", "--i-max", "5")
+    assert invoke(*args, "--sequences", "08").exit_code == 0
+    rows = list(csv.DictReader(out.open()))
+    assert rows and all(1 <= int(r["target"]) - int(r["source"]) <= 5 for r in rows)
+
+
+def test_eval_on_the_real_pair_writes_the_report(koide_folder, tmp_path):
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("sequence,source,target\nkoide,0,1\n")
+    out = tmp_path / "report.json"
+    result = invoke("eval", "--dataset", "folder", "--root", koide_folder, "--pairs", pairs, "--out", out)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    (row,) = report["pairs"]
+    assert row["success"] is True and row["rre_deg"] < 2.5
+    assert report["summary"]["rr"] == 1.0 and "mRR" in result.output
+
+
+def test_synth_writes_a_readable_archive(tmp_path):
+    result = invoke("synth", "--out", tmp_path, "--sequences", "06:val:4", "--layouts", "kitti")
+    assert result.exit_code == 0, result.output
+    assert "scans/s" in result.output
+    assert open_archive("kitti", tmp_path / "kitti").sequences("val") == ["06"]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("eval", "--dataset", "folder", "--features", "sift"), "--features"),
+        (("eval", "--dataset", "folder", "--estimator", "icp"), "--estimator"),
+        (("eval", "--dataset", "folder", "--voxel", "0"), "--voxel"),
+        (("synth", "--sequences", "08-test-5"), "NAME:SPLIT:FRAMES"),
+        (("pairs", "--dataset", "lidarnet"), "--dataset"),
+    ],
+)
+def test_bad_options_name_the_field(koide_folder, args, message):
+    result = runner.invoke(app, [*args, "--root", str(koide_folder)] if args[0] != "synth" else list(args))
+    assert result.exit_code == 2
+    assert message in result.output
+
+
+def test_a_bad_pair_list_names_the_column(koide_folder, tmp_path):
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("sequence,src,target\nkoide,0,1\n")
+    result = runner.invoke(app, ["eval", "--dataset", "folder", "--root", str(koide_folder), "--pairs", str(pairs)])
+    assert result.exit_code == 2 and "source" in result.output
+
+
+def test_a_folder_archive_has_no_splits(koide_folder, tmp_path):
+    # no --pairs: the folder's one sequence; the 0.5 m pair is in no distance bin, so the report holds no pairs
+    out = tmp_path / "r.json"
+    assert invoke("eval", "--dataset", "folder", "--root", koide_folder, "--out", out).exit_code == 0
+    assert json.loads(out.read_text())["summary"]["n_pairs"] == 0
+    result = runner.invoke(app, ["eval", "--dataset", "folder", "--root", str(koide_folder), "--split", "test"])
+    assert result.exit_code == 2 and "no splits" in result.output
