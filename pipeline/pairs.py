@@ -187,7 +187,7 @@ def pairs_of_archive(
                 raise ValueError(f"sequence {sequence} has no poses: evaluation pairs need them (give --pairs)")
             pairs.extend(evaluation_pairs(index, seed=seed + k))
         elif protocol == "train":
-            pairs.extend(training_pairs(index, i_max, rng))
+            pairs.extend(training_pairs(index, i_max, rng, archive.train_start_every, archive.train_max_distance_m))
         else:
             raise ValueError(f"unknown pair protocol {protocol!r}; valid: eval, train")
     return pairs

@@ -18,6 +18,8 @@ class Archive(Protocol):
 
     root: Path
     has_splits: bool  # whether sequences(split) knows train / val / test
+    train_start_every: int  # training pairs start every this many frames (KITTI 11, nuScenes 8)
+    train_max_distance_m: float | None  # training pairs farther apart are dropped (nuScenes 100 m)
 
     def sequences(self, split: str | None = None) -> list[str]:
         """Sequence names present on disk, optionally only those of a split ("train", "val", "test")."""

@@ -43,6 +43,8 @@ class FolderArchive:
     """
 
     has_splits = False
+    train_start_every = 11
+    train_max_distance_m: float | None = None
 
     def __init__(
         self,

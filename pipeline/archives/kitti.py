@@ -49,6 +49,8 @@ class KittiArchive:
     """
 
     has_splits = True
+    train_start_every = 11
+    train_max_distance_m: float | None = None
 
     def __init__(self, root: Path, *, labels: bool = True) -> None:
         self.root = Path(root)

@@ -56,6 +56,8 @@ class NuScenesArchive:
     """
 
     has_splits = True
+    train_start_every = 8
+    train_max_distance_m: float | None = 100.0
 
     def __init__(self, root: Path, *, version: str | None = None, split_file: str | Path | None = None) -> None:
         self.root = Path(root)

@@ -6,7 +6,7 @@ import yaml
 
 from pipeline.archives import open_archive
 from pipeline.geometry import transform_points
-from pipeline.pairs import with_ground_truth
+from pipeline.pairs import pairs_of_archive, with_ground_truth
 from pipeline.synth.archive import SynthConfig, SynthSequence, parse_sequences, synthesize
 from pipeline.synth.lidar import LabelledScene
 from pipeline.synth.world import WorldConfig, build_world
@@ -72,3 +72,12 @@ def test_sequence_specs():
         parse_sequences("08:test")
     with pytest.raises(ValueError, match="split"):
         parse_sequences("08:holdout:10")
+
+
+def test_training_pairs_follow_each_archive_protocol(synthetic_archive):
+    kitti = open_archive("kitti", synthetic_archive / "kitti")
+    nusc = open_archive("nuscenes", synthetic_archive / "nuscenes")
+    kitti_pairs = pairs_of_archive(kitti, ["08"], "train", seed=0, i_max=3)
+    nusc_pairs = pairs_of_archive(nusc, ["scene-0008"], "train", seed=0, i_max=5)
+    assert [p.source for p in kitti_pairs] == list(range(0, 70, 11))[: len(kitti_pairs)]
+    assert [p.source for p in nusc_pairs] == [0, 8] and all(p.distance_m <= 100.0 for p in nusc_pairs)
