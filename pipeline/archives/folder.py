@@ -17,8 +17,7 @@ from pipeline.archives.base import ArchiveError, register_archive
 from pipeline.archives.formats import (
     Cloud,
     bin_from_bytes,
-    content_hash,
-    finite_points,
+    build_scan,
     pcd_from_bytes,
     ply_from_bytes,
     read_bytes,
@@ -86,21 +85,9 @@ class FolderArchive:
         path = paths[frame]
         data = read_bytes(path)
         points, intensity = self._parse(data, path)
-        if intensity is None:
-            intensity = np.zeros(len(points), dtype=np.float32)
-        points, intensity, _, n_dropped = finite_points(points, intensity, path=path)
-        return Scan(
-            scan_id=f"{sequence}/{frame:06d}",
-            sequence=sequence,
-            frame=frame,
-            points=points,
-            intensity=intensity,
-            T_world_sensor=None if index.T_world_sensor is None else index.T_world_sensor[frame],
-            content_hash=content_hash(data),
-            timestamp_s=None if index.timestamps_s is None else float(index.timestamps_s[frame]),
-            n_nonfinite_dropped=n_dropped,
-            path=str(path),
-        )
+        T_world_sensor = None if index.T_world_sensor is None else index.T_world_sensor[frame]
+        timestamp_s = None if index.timestamps_s is None else float(index.timestamps_s[frame])
+        return build_scan(sequence, frame, data, path, points, intensity, T_world_sensor, None, timestamp_s)
 
     def _scan_paths(self, sequence: str) -> list[Path]:
         if sequence not in self._scans:

@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.archives.base import ArchiveError
+from schemas.scan import Scan
 
 RIGID_TOLERANCE = 1e-3  # largest |R R^T - I| entry accepted for a calibration rotation
 INTENSITY_FIELDS = ("intensity", "scalar_intensity")  # PLY / PCD field names read as intensity
@@ -117,6 +118,39 @@ def finite_points(
         labels = None if labels is None else labels[finite]
     kept_points = np.ascontiguousarray(points, dtype=np.float32)
     return kept_points, np.ascontiguousarray(intensity, dtype=np.float32), labels, n_dropped
+
+
+def build_scan(
+    sequence: str,
+    frame: int,
+    data: bytes,
+    path: str | Path,
+    points: np.ndarray,
+    intensity: np.ndarray | None,
+    T_world_sensor: np.ndarray | None,
+    labels: np.ndarray | None = None,
+    timestamp_s: float | None = None,
+) -> Scan:
+    """The Scan of a point file's parsed contents: non-finite points dropped and counted, bytes hashed.
+
+    ``intensity`` None (a format without it) becomes zeros.
+    """
+    if intensity is None:
+        intensity = np.zeros(len(points), dtype=np.float32)
+    points, intensity, labels, n_dropped = finite_points(points, intensity, labels, path=path)
+    return Scan(
+        scan_id=f"{sequence}/{frame:06d}",
+        sequence=sequence,
+        frame=frame,
+        points=points,
+        intensity=intensity,
+        T_world_sensor=T_world_sensor,
+        content_hash=content_hash(data),
+        labels=labels,
+        timestamp_s=timestamp_s,
+        n_nonfinite_dropped=n_dropped,
+        path=str(path),
+    )
 
 
 # --- PLY ----------------------------------------------------------------------------------------------

@@ -21,8 +21,7 @@ import numpy as np
 from pipeline.archives.base import ArchiveError, register_archive
 from pipeline.archives.formats import (
     bin_from_bytes,
-    content_hash,
-    finite_points,
+    build_scan,
     read_bytes,
     read_kitti_calib,
     read_kitti_poses,
@@ -87,20 +86,9 @@ class KittiArchive:
         data = read_bytes(path)
         cloud = bin_from_bytes(data, BIN_FIELDS, path)  # (N, 4) float32
         labels = self._labels(sequence, frame, len(cloud))
-        points, intensity, labels, n_dropped = finite_points(cloud[:, :3], cloud[:, 3], labels, path=path)
-        return Scan(
-            scan_id=f"{sequence}/{frame:06d}",
-            sequence=sequence,
-            frame=frame,
-            points=points,
-            intensity=intensity,
-            T_world_sensor=None if index.T_world_sensor is None else index.T_world_sensor[i],
-            content_hash=content_hash(data),
-            labels=labels,
-            timestamp_s=None if index.timestamps_s is None else float(index.timestamps_s[i]),
-            n_nonfinite_dropped=n_dropped,
-            path=str(path),
-        )
+        T_world_sensor = None if index.T_world_sensor is None else index.T_world_sensor[i]
+        timestamp_s = None if index.timestamps_s is None else float(index.timestamps_s[i])
+        return build_scan(sequence, frame, data, path, cloud[:, :3], cloud[:, 3], T_world_sensor, labels, timestamp_s)
 
     def _sequence_dir(self, sequence: str) -> Path:
         seq_dir = self._sequences_dir / sequence

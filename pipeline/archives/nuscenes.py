@@ -24,8 +24,7 @@ import numpy as np
 from pipeline.archives.base import ArchiveError, register_archive
 from pipeline.archives.formats import (
     bin_from_bytes,
-    content_hash,
-    finite_points,
+    build_scan,
     pose_matrices,
     read_bytes,
     read_text,
@@ -111,18 +110,15 @@ class NuScenesArchive:
         path = self.root / key_frame.filename
         data = read_bytes(path)
         cloud = bin_from_bytes(data, BIN_FIELDS, path)  # (N, 5) float32
-        points, intensity, _, n_dropped = finite_points(cloud[:, :3], cloud[:, 3], path=path)
-        return Scan(
-            scan_id=f"{sequence}/{frame:06d}",
-            sequence=sequence,
-            frame=frame,
-            points=points,
-            intensity=intensity,
-            T_world_sensor=key_frame.T_world_sensor,
-            content_hash=content_hash(data),
+        return build_scan(
+            sequence,
+            frame,
+            data,
+            path,
+            cloud[:, :3],
+            cloud[:, 3],
+            key_frame.T_world_sensor,
             timestamp_s=key_frame.timestamp_us * 1e-6,
-            n_nonfinite_dropped=n_dropped,
-            path=str(path),
         )
 
     def _scene(self, sequence: str) -> list[KeyFrame]:
