@@ -84,3 +84,12 @@ def test_a_folder_archive_has_no_splits(koide_folder, tmp_path):
     assert json.loads(out.read_text())["summary"]["n_pairs"] == 0
     result = runner.invoke(app, ["eval", "--dataset", "folder", "--root", str(koide_folder), "--split", "test"])
     assert result.exit_code == 2 and "no splits" in result.output
+
+
+def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
+    result = invoke("demo", "--out", tmp_path, "--frames", 60, "--pairs-per-bin", 1, "--max-iterations", 20000)
+    assert result.exit_code == 0, result.output
+    assert result.output.count("mRR") == 2  # the KITTI and the nuScenes table
+    for dataset in ("kitti", "nuscenes"):
+        report = json.loads((tmp_path / f"report_{dataset}.json").read_text())
+        assert report["summary"]["n_pairs"] >= 1 and report["summary"]["n_errors"] == 0
