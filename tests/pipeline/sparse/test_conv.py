@@ -1,0 +1,228 @@
+"""Sparse convolutions against dense conv3d / conv_transpose3d on the densified grid (float64)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pipeline.sparse import (
+    CoordinateManager,
+    KernelMap,
+    SparseConv3d,
+    SparseConvTranspose3d,
+    SparseTensor,
+    kernel_offsets,
+    sparse_conv,
+)
+
+
+@pytest.fixture
+def restore_threads() -> Iterator[None]:
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def random_coords(seed: int, extent: int = 9, density: float = 0.3, low: int = -5, batches: int = 2) -> torch.Tensor:
+    """(M, 4) unique int64 voxels: each cell of [low, low + extent)^3 occupied with probability ``density``."""
+    gen = torch.Generator().manual_seed(seed)
+    axis = torch.arange(low, low + extent)
+    grid = torch.cartesian_prod(torch.arange(batches), axis, axis, axis)
+    keep = torch.rand(len(grid), generator=gen) < density
+    return grid[keep]
+
+
+def densify(coords: torch.Tensor, features: torch.Tensor, origin: int, stride: int, size: int) -> torch.Tensor:
+    """(B, C, size, size, size) dense grid of stride-``stride`` cells starting at ``origin`` (differentiable)."""
+    index = (coords[:, 1:] - origin) // stride
+    batches = int(coords[:, 0].max()) + 1
+    dense = features.new_zeros(batches, size, size, size, features.shape[1])
+    dense = dense.index_put((coords[:, 0], index[:, 0], index[:, 1], index[:, 2]), features)
+    return dense.permute(0, 4, 1, 2, 3)
+
+
+def read_sites(dense: torch.Tensor, coords: torch.Tensor, origin: int, stride: int, shift: int = 0) -> torch.Tensor:
+    """(M, C) values of a dense (B, C, X, Y, Z) grid at the voxels ``coords`` (index shifted by ``shift``)."""
+    index = (coords[:, 1:] - origin) // stride + shift
+    return dense.permute(0, 2, 3, 4, 1)[coords[:, 0], index[:, 0], index[:, 1], index[:, 2]]
+
+
+def sparse_weight(dense_weight: torch.Tensor) -> torch.Tensor:
+    """conv3d weight (C_out, C_in, k, k, k) -> sparse layout (k^3, C_in, C_out)."""
+    c_out, c_in = dense_weight.shape[:2]
+    return dense_weight.permute(2, 3, 4, 1, 0).reshape(-1, c_in, c_out)
+
+
+def sparse_weight_transposed(dense_weight: torch.Tensor) -> torch.Tensor:
+    """conv_transpose3d weight (C_in, C_out, k, k, k) -> sparse layout (k^3, C_in, C_out)."""
+    c_in, c_out = dense_weight.shape[:2]
+    return dense_weight.permute(2, 3, 4, 0, 1).reshape(-1, c_in, c_out)
+
+
+def assert_same_values_and_grads(
+    sparse_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    dense_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    features: torch.Tensor,
+    weight: torch.Tensor,
+) -> None:
+    """Both functions of (features, weight) agree in value and in the gradients of a random linear loss."""
+    features = features.requires_grad_()
+    weight = weight.requires_grad_()
+    out_sparse, out_dense = sparse_fn(features, weight), dense_fn(features, weight)
+    torch.testing.assert_close(out_sparse, out_dense, rtol=1e-10, atol=1e-10)
+    upstream = torch.randn(out_dense.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    grads_sparse = torch.autograd.grad((out_sparse * upstream).sum(), [features, weight])
+    grads_dense = torch.autograd.grad((out_dense * upstream).sum(), [features, weight])
+    for grad_sparse, grad_dense in zip(grads_sparse, grads_dense, strict=True):
+        torch.testing.assert_close(grad_sparse, grad_dense, rtol=1e-10, atol=1e-10)
+
+
+def random_inputs(num_rows: int, c_in: int, c_out: int, kernel_size: int, seed: int) -> tuple[torch.Tensor, ...]:
+    gen = torch.Generator().manual_seed(seed)
+    features = torch.randn(num_rows, c_in, dtype=torch.float64, generator=gen)
+    weight = torch.randn(c_out, c_in, kernel_size, kernel_size, kernel_size, dtype=torch.float64, generator=gen)
+    return features, weight
+
+
+# (kernel size, C_in): C_in * k^3 <= 256 takes the dense-gather path, larger the gather-GEMM-scatter path
+@pytest.mark.parametrize(("kernel_size", "c_in"), [(3, 3), (3, 16), (5, 1), (5, 4)])
+def test_submanifold_conv_matches_dense_conv3d(kernel_size: int, c_in: int) -> None:
+    coords = random_coords(seed=kernel_size * 100 + c_in)
+    kernel_map = CoordinateManager(coords).kernel_map(1, 1, kernel_size)
+    features, dense_weight = random_inputs(len(coords), c_in, 5, kernel_size, seed=c_in)
+    origin, size = -5, 9
+
+    def dense_fn(f: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        out = F.conv3d(densify(coords, f, origin, 1, size), w, padding=(kernel_size - 1) // 2)
+        return read_sites(out, coords, origin, 1)
+
+    assert_same_values_and_grads(
+        lambda f, w: sparse_conv(f, sparse_weight(w), kernel_map), dense_fn, features, dense_weight
+    )
+
+
+# (kernel size, input tensor stride, C_in); output stride = 2 x input stride, dense grid origin a multiple of it
+@pytest.mark.parametrize(
+    ("kernel_size", "stride_in", "c_in"), [(3, 1, 3), (3, 1, 16), (2, 1, 3), (2, 1, 40), (3, 2, 16)]
+)
+def test_strided_conv_matches_dense_conv3d(kernel_size: int, stride_in: int, c_in: int) -> None:
+    manager = CoordinateManager(random_coords(seed=kernel_size + stride_in, extent=12, low=-6))
+    stride_out = 2 * stride_in
+    coords_in, coords_out = manager.coords(stride_in), manager.coords(stride_out)
+    kernel_map = manager.kernel_map(stride_in, stride_out, kernel_size)
+    features, dense_weight = random_inputs(len(coords_in), c_in, 6, kernel_size, seed=kernel_size)
+    origin, size = -8, 16 // stride_in  # [-8, 8) in finest units
+    padding = (kernel_size - 1) // 2
+
+    def dense_fn(f: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        out = F.conv3d(densify(coords_in, f, origin, stride_in, size), w, stride=2, padding=padding)
+        return read_sites(out, coords_out, origin, stride_out)
+
+    assert len(coords_out) < len(coords_in)
+    assert_same_values_and_grads(
+        lambda f, w: sparse_conv(f, sparse_weight(w), kernel_map), dense_fn, features, dense_weight
+    )
+
+
+@pytest.mark.parametrize(("kernel_size", "stride_fine", "c_in"), [(3, 1, 4), (3, 1, 24), (2, 1, 24), (3, 2, 24)])
+def test_transposed_conv_matches_dense_conv_transpose3d(kernel_size: int, stride_fine: int, c_in: int) -> None:
+    manager = CoordinateManager(random_coords(seed=kernel_size * stride_fine, extent=12, low=-6))
+    stride_coarse = 2 * stride_fine
+    coords_fine, coords_coarse = manager.coords(stride_fine), manager.coords(stride_coarse)
+    kernel_map = manager.kernel_map(stride_fine, stride_coarse, kernel_size).transposed
+    features, weight_co_ci = random_inputs(len(coords_coarse), c_in, 5, kernel_size, seed=3)
+    dense_weight = weight_co_ci.transpose(0, 1).contiguous()  # (C_in, C_out, k, k, k)
+    origin, size = -8, 16 // stride_coarse
+    padding = (kernel_size - 1) // 2
+
+    def dense_fn(f: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        # unpadded transposed conv: fine cell i of the padded output is cell i + padding here
+        out = F.conv_transpose3d(densify(coords_coarse, f, origin, stride_coarse, size), w, stride=2)
+        return read_sites(out, coords_fine, origin, stride_fine, shift=padding)
+
+    assert_same_values_and_grads(
+        lambda f, w: sparse_conv(f, sparse_weight_transposed(w), kernel_map), dense_fn, features, dense_weight
+    )
+
+
+def small_maps() -> dict[str, tuple[KernelMap, int]]:
+    """Small kernel maps and their input widths, one per code path."""
+    manager = CoordinateManager(random_coords(seed=7, extent=5, density=0.4, batches=1))
+    return {
+        "submanifold k3 scatter": (manager.kernel_map(1, 1, 3), 10),
+        "submanifold k5 dense gather": (manager.kernel_map(1, 1, 5), 1),
+        "strided k3": (manager.kernel_map(1, 2, 3), 10),
+        "transposed k3": (manager.kernel_map(1, 2, 3).transposed, 10),
+        "strided k2 dense gather": (manager.kernel_map(1, 2, 2), 2),
+    }
+
+
+@pytest.mark.parametrize("name", list(small_maps()))
+def test_gradcheck(name: str) -> None:
+    kernel_map, c_in = small_maps()[name]
+    gen = torch.Generator().manual_seed(0)
+    features = torch.randn(kernel_map.num_in, c_in, dtype=torch.float64, generator=gen, requires_grad=True)
+    weight = torch.randn(kernel_map.kernel_volume, c_in, 3, dtype=torch.float64, generator=gen, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, w: sparse_conv(f, w, kernel_map), (features, weight))
+
+
+def test_one_and_two_threads_agree(restore_threads: None) -> None:
+    coords = random_coords(seed=11, extent=24, density=0.25)
+    x = SparseTensor.from_coords(coords, torch.randn(len(coords), 32, dtype=torch.float64))
+    down = SparseConv3d(32, 32, kernel_size=3, stride=2).double()
+    layers = [SparseConv3d(32, 32, kernel_size=3).double(), down, SparseConvTranspose3d(32, 32, 3, stride=2).double()]
+
+    def run(threads: int) -> list[torch.Tensor]:
+        torch.set_num_threads(threads)
+        features = x.features.clone().requires_grad_()
+        y = SparseTensor(features, 1, x.manager)
+        for layer in layers:
+            y = layer(y)
+        params = [layer.weight for layer in layers]
+        grads = torch.autograd.grad(y.features.square().sum(), [features, *params])
+        return [y.features.detach(), *grads]
+
+    for one, two in zip(run(1), run(2), strict=True):
+        torch.testing.assert_close(one, two, rtol=1e-12, atol=1e-12)
+
+
+def test_kernel_map_pairs_follow_the_offset_definition() -> None:
+    manager = CoordinateManager(random_coords(seed=5, extent=10))
+    coords_in, coords_out = manager.coords(2), manager.coords(4)
+    kernel_map = manager.kernel_map(2, 4, 3)
+    offsets = kernel_offsets(3)
+    offset_of_pair = torch.repeat_interleave(torch.arange(27), torch.tensor(kernel_map.offset_counts))
+    expected = coords_out[kernel_map.out_index, 1:] + 2 * offsets[offset_of_pair]
+    assert torch.equal(coords_in[kernel_map.in_index, 1:], expected)
+    assert torch.equal(coords_in[kernel_map.in_index, 0], coords_out[kernel_map.out_index, 0])
+    # every input voxel within the kernel of an output voxel is found: brute force over all pairs
+    diff = (coords_in[:, None, 1:] - coords_out[None, :, 1:]) // 2
+    exact = (coords_in[:, None, 1:] - coords_out[None, :, 1:]) % 2 == 0
+    same_batch = coords_in[:, None, 0] == coords_out[None, :, 0]
+    within = (exact & (diff >= -1) & (diff <= 1)).all(dim=2) & same_batch
+    assert int(within.sum()) == len(kernel_map.in_index)
+
+
+def test_kernel_maps_are_cached_and_shared() -> None:
+    manager = CoordinateManager(random_coords(seed=2))
+    assert manager.kernel_map(1, 2, 3) is manager.kernel_map(1, 2, 3)
+    x = SparseTensor.from_coords(random_coords(seed=2), torch.ones(len(random_coords(seed=2)), 1))
+    down = SparseConv3d(1, 4, kernel_size=3, stride=2)(x)
+    up = SparseConvTranspose3d(4, 2, kernel_size=3, stride=2)(down)
+    assert up.stride == 1 and torch.equal(up.coords, x.coords)
+    assert set(x.manager._kernel_maps) == {(1, 2, 3)}
+
+
+def test_layers_reject_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="odd kernel_size"):
+        SparseConv3d(4, 4, kernel_size=2)
+    with pytest.raises(ValueError, match="stride >= 2"):
+        SparseConvTranspose3d(4, 4, kernel_size=3, stride=1)
+    kernel_map = CoordinateManager(random_coords(seed=1)).kernel_map(1, 1, 3)
+    with pytest.raises(ValueError, match="weight must have shape"):
+        sparse_conv(torch.zeros(kernel_map.num_in, 4), torch.zeros(9, 4, 4), kernel_map)
+    with pytest.raises(ValueError, match="features_in must have shape"):
+        sparse_conv(torch.zeros(3, 4), torch.zeros(27, 4, 4), kernel_map)
