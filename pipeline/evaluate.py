@@ -175,19 +175,24 @@ class EvalConfig(BaseModel):
     """What `caesar eval` runs: features, estimator, and how many pairs."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    features: str = Field("fpfh", description="feature extractor name (pipeline.registration.FEATURES)")
+    features: str = Field("fpfh", description="'fpfh' or the path of an FCGF checkpoint")
     estimator: str = Field("ransac", description="estimator name (pipeline.registration.ESTIMATORS)")
     fpfh: FpfhConfig = FpfhConfig()
     ransac: RansacConfig = RansacConfig()
     max_pairs_per_bin: int | None = Field(None, ge=1, description="evenly subsample each bin (quick runs)")
+    device: str = Field("cpu", description="torch device of learned features")
     seed: int = 0
 
 
 def run_evaluation(
-    archive: Archive, pairs: Sequence[ScanPair], config: EvalConfig, progress: bool = True
+    archive: Archive,
+    pairs: Sequence[ScanPair],
+    config: EvalConfig,
+    progress: bool = True,
+    extractor: FeatureExtractor | None = None,
 ) -> EvalReport:
-    """Build the named extractor and estimator and evaluate (optionally subsampled) pairs."""
-    extractor = make_features(config.features, config=config.fpfh)
+    """Evaluate (optionally subsampled) pairs with the configured estimator and features (or ``extractor``)."""
+    extractor = extractor or make_features(config.features, config.fpfh, config.device)
     estimator = make_estimator(config.estimator, config=config.ransac)
     if config.max_pairs_per_bin is not None:
         pairs = limit_per_bin(pairs, config.max_pairs_per_bin)

@@ -127,17 +127,22 @@ def feature_match_recall(
     T_target_source: np.ndarray,
     ks: Sequence[int] = (1, 5),
     tau_m: float = 0.3,
+    max_points: int | None = None,
+    seed: int = 0,
 ) -> dict[int, float]:
     """rho_K: share of overlapping source points whose true match is among their K feature-space neighbours.
 
     The overlap region holds the source points with a target point within ``tau_m`` under the ground truth;
     for each, a hit means one of its K nearest target features lies within ``tau_m`` of the transformed point
-    (the paper's supplement, eq. rho_K). Features are compared by Euclidean distance.
+    (the paper's supplement, eq. rho_K). Features are compared by Euclidean distance. ``max_points`` estimates
+    rho_K on that many random overlapping source points (seeded), for quick monitoring.
     """
     src_in_tgt = transform_points(T_target_source, points_src.astype(np.float64))
     tree = cKDTree(points_tgt)
     near, _ = tree.query(src_in_tgt, k=1, distance_upper_bound=tau_m)
     overlap = np.flatnonzero(np.isfinite(near))
+    if max_points is not None and len(overlap) > max_points:
+        overlap = np.sort(np.random.default_rng(seed).choice(overlap, max_points, replace=False))
     if len(overlap) == 0:
         return {k: 0.0 for k in ks}
     k_max = max(ks)

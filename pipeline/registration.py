@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -136,14 +137,32 @@ def _subsample(features: Features, n: int, rng: np.random.Generator) -> tuple[ob
     return cloud, feat
 
 
-FEATURES: dict[str, Callable[..., FeatureExtractor]] = {"fpfh": Fpfh}
+class FcgfFeatures:
+    """Learned FCGF descriptors of a checkpoint; keypoints are one raw point per occupied voxel."""
+
+    def __init__(self, checkpoint: str | Path, device: str = "cpu") -> None:
+        from pipeline.fcgf import load_checkpoint
+
+        self.model, _ = load_checkpoint(checkpoint, device)
+        self.device = device
+
+    def __call__(self, points: np.ndarray) -> Features:
+        from pipeline.fcgf import describe
+
+        description = describe(self.model, points, self.device)
+        return Features(description.points.astype(np.float64), description.features)
+
+
 ESTIMATORS: dict[str, Callable[..., Estimator]] = {"ransac": Ransac}
 
 
-def make_features(name: str, **options: object) -> FeatureExtractor:
-    if name not in FEATURES:
-        raise ValueError(f"unknown features {name!r}; valid: {', '.join(sorted(FEATURES))}")
-    return FEATURES[name](**options)
+def make_features(name: str, fpfh: FpfhConfig | None = None, device: str = "cpu") -> FeatureExtractor:
+    """``"fpfh"`` (with its config) or the path of an FCGF checkpoint (loaded on ``device``)."""
+    if name == "fpfh":
+        return Fpfh(fpfh)
+    if Path(name).is_file():
+        return FcgfFeatures(name, device)
+    raise ValueError(f"unknown features {name!r}; valid: fpfh, or the path of an FCGF checkpoint")
 
 
 def make_estimator(name: str, **options: object) -> Estimator:

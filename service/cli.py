@@ -8,11 +8,14 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from service.cli_seg import seg_app
+
 if TYPE_CHECKING:
     from pipeline.archives.base import Archive
     from pipeline.synth.archive import SynthConfig
 
 app = typer.Typer(name="caesar", no_args_is_help=True, add_completion=False, help="CAESAR pseudo-label service")
+app.add_typer(seg_app, name="seg", help="the frozen segmentation model: train and evaluate")
 
 
 class Dataset(str, Enum):
@@ -111,11 +114,12 @@ def evaluate(
     pairs_file: Annotated[
         Path | None, typer.Option("--pairs", exists=True, dir_okay=False, help="CSV with sequence,source,target")
     ] = None,
-    features: Annotated[str, typer.Option(help="feature extractor: fpfh")] = "fpfh",
+    features: Annotated[str, typer.Option(help="fpfh, or the path of an FCGF checkpoint")] = "fpfh",
     voxel: Annotated[float, typer.Option(min=0.01, help="voxel size (m) of the features")] = 0.3,
     estimator: Annotated[str, typer.Option(help="estimator: ransac")] = "ransac",
     max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations at most")] = 4_000_000,
     max_pairs_per_bin: Annotated[int | None, typer.Option(min=1, help="evenly subsample each bin (quick runs)")] = None,
+    device: Annotated[str, typer.Option(help="torch device of learned features (cpu, cuda, cuda:1)")] = "cpu",
     seed: SeedOpt = 0,
 ) -> None:
     """Register pairs and write a JSON report with RR per distance bin and mRR."""
@@ -123,9 +127,8 @@ def evaluate(
 
     from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
     from pipeline.pairs import attach_ground_truth, pairs_of_archive, read_pairs_csv
-    from pipeline.registration import ESTIMATORS, FEATURES, FpfhConfig, RansacConfig
+    from pipeline.registration import ESTIMATORS, FpfhConfig, RansacConfig, make_features
 
-    _known(features, FEATURES, "--features")
     _known(estimator, ESTIMATORS, "--estimator")
     try:
         config = EvalConfig(
@@ -134,10 +137,14 @@ def evaluate(
             fpfh=FpfhConfig(voxel_m=voxel, normal_radius_m=3 * voxel, feature_radius_m=5 * voxel),
             ransac=RansacConfig(max_iterations=max_iterations),
             max_pairs_per_bin=max_pairs_per_bin,
+            device=device,
             seed=seed,
         )
+        extractor = make_features(config.features, config.fpfh, config.device)
     except ValidationError as error:
         raise typer.BadParameter(str(error)) from None
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--features") from None
     archive = _open(dataset, root)
     if pairs_file is not None:
         try:
@@ -146,7 +153,7 @@ def evaluate(
             raise typer.BadParameter(str(error), param_hint="--pairs") from None
     else:
         chosen = pairs_of_archive(archive, _sequences(archive, sequences, split), "eval", seed)
-    report = run_evaluation(archive, chosen, config)
+    report = run_evaluation(archive, chosen, config, extractor=extractor)
     write_report(report, out)
     typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}"))
     if report.n_errors:
@@ -223,6 +230,62 @@ def demo(
         write_report(report, out / f"report_{dataset}.json")
         typer.echo(format_recall_table(report.summary, f"\nFPFH + RANSAC, synthetic {dataset} test split"))
     typer.echo(f"\nreports: {out}/report_kitti.json, {out}/report_nuscenes.json")
+
+
+SMALL_FCGF = {"encoder_channels": (16, 32, 64, 96), "decoder_channels": (32, 32, 32, 64)}
+
+
+@app.command("train-supervised")
+def train_supervised(
+    dataset: DatasetOpt = Dataset.kitti,
+    root: RootOpt = Path("."),
+    out: Annotated[Path, typer.Option(help="run folder: checkpoints, metrics.csv, tensorboard/")] = Path(
+        "runs/fcgf_supervised"
+    ),
+    epochs: Annotated[int, typer.Option(min=1)] = 10,
+    small: Annotated[bool, typer.Option(help="a narrow FCGF (16/32/64/96) for CPU runs and the demo")] = False,
+    progressive: Annotated[bool, typer.Option(help="FCGF+C: I_max grows from 1 to --i-end over the epochs")] = False,
+    i_end: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 11,
+    batch_size: Annotated[int, typer.Option(min=1)] = 2,
+    lr: Annotated[float, typer.Option(min=0.0)] = 0.1,
+    max_pairs_per_epoch: Annotated[int | None, typer.Option(min=1, help="cap the pairs of an epoch")] = None,
+    device: Annotated[str, typer.Option(help="torch device (cpu, cuda, cuda:1)")] = "cpu",
+    seed: SeedOpt = 0,
+) -> None:
+    """Train FCGF with ground-truth poses (the supervised baseline); resumes from OUT/last.pt."""
+    import yaml
+    from pydantic import ValidationError
+
+    from pipeline.fcgf import FCGFConfig
+    from pipeline.supervised import SupervisedConfig, SupervisedTrainer
+
+    try:
+        config = SupervisedConfig(
+            fcgf=FCGFConfig(**SMALL_FCGF) if small else FCGFConfig(),
+            epochs=epochs,
+            progressive=progressive,
+            i_end=i_end,
+            batch_size=batch_size,
+            lr=lr,
+            max_pairs_per_epoch=max_pairs_per_epoch,
+            seed=seed,
+        )
+    except ValidationError as error:
+        raise typer.BadParameter(str(error)) from None
+    archive = _open(dataset, root)
+    try:
+        trainer = SupervisedTrainer(archive, out, config, device)
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--out") from None
+    (out / "config.yaml").write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
+    if trainer.start_epoch:
+        typer.echo(f"resuming {out} at epoch {trainer.start_epoch}")
+    for log in trainer.run():
+        typer.echo(
+            f"epoch {log.epoch:3d}  I_max {log.i_max:2d}  pairs {log.pairs:4d}  loss {log.loss:.4f}  "
+            f"val rho1 {log.val_rho1:.3f} rho5 {log.val_rho5:.3f}  {log.seconds:.0f} s"
+        )
+    typer.echo(f"checkpoints: {out}/last.pt, {out}/epoch_*.pt; log: {out}/metrics.csv")
 
 
 def main() -> None:

@@ -97,3 +97,14 @@ def test_feature_match_recall_top1_and_top5():
     rho = feature_match_recall(src, target_points, feats, target_feats, T, ks=(1, 3, 4, 5))
     assert rho[1] == 0.0 and rho[3] == 0.0
     assert rho[4] == 1.0 and rho[5] == 1.0
+
+
+def test_feature_match_recall_on_a_subset_estimates_the_whole():
+    rng = np.random.default_rng(4)
+    src = rng.uniform(-30, 30, size=(5000, 3)).astype(np.float32)
+    feats = rng.normal(size=(5000, 8)).astype(np.float32)
+    noisy = feats + rng.normal(scale=0.5, size=feats.shape).astype(np.float32)
+    whole = feature_match_recall(src, src, feats, noisy, np.eye(4))
+    part = feature_match_recall(src, src, feats, noisy, np.eye(4), max_points=1000, seed=1)
+    assert 0.1 < whole[1] < 0.95
+    assert part[1] == pytest.approx(whole[1], abs=0.05) and part[5] == pytest.approx(whole[5], abs=0.05)

@@ -46,7 +46,7 @@ def test_ransac_recovers_a_known_random_transform(koide_pair, seed):
 
 def test_ransac_on_the_real_hdl32e_pair(koide_pair):
     source, target, T_gt = koide_pair
-    fpfh = make_features("fpfh", config=FpfhConfig())
+    fpfh = make_features("fpfh", FpfhConfig())
     result = make_estimator("ransac")(fpfh(source), fpfh(target), 0)
     rre, rte = pose_errors(result.T_target_source, T_gt)
     # small_gicp's own test accepts 2.5 deg / 0.2 m around this reference; RANSAC alone is coarser in t
@@ -62,7 +62,7 @@ def test_ransac_is_deterministic_given_a_seed(koide_pair):
 
 
 def test_unknown_names_list_the_valid_ones():
-    with pytest.raises(ValueError, match="valid: fpfh"):
+    with pytest.raises(ValueError, match="valid: fpfh, or the path of an FCGF checkpoint"):
         make_features("fcgf2")
     with pytest.raises(ValueError, match="valid: ransac"):
         make_estimator("icp")

@@ -1,0 +1,59 @@
+"""Supervised FCGF: positives under the augmented ground truth, epoch logs, checkpoints, resume."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.archives import open_archive
+from pipeline.fcgf import FCGFConfig, load_checkpoint
+from pipeline.registration import make_features
+from pipeline.supervised import LAST_CHECKPOINT, METRICS_CSV, SupervisedConfig, SupervisedTrainer, augmented_item
+from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
+
+TINY = FCGFConfig(encoder_channels=(8, 16, 16, 16), decoder_channels=(16, 16, 16, 16), conv1_kernel_size=3)
+
+
+@pytest.fixture(scope="module")
+def train_archive(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sup")
+    sequences = (SynthSequence(name="00", split="train", frames=24), SynthSequence(name="06", split="val", frames=60))
+    synthesize(out, SynthConfig(seed=11, sequences=sequences, layouts=("kitti",)))
+    return open_archive("kitti", out / "kitti")
+
+
+def test_augmented_positives_are_true_correspondences(train_archive):
+    index = train_archive.index("00")
+    src, tgt = train_archive.load("00", 0).points, train_archive.load("00", 4).points
+    T = np.linalg.inv(index.pose_of(4)) @ index.pose_of(0)
+    item = augmented_item(src, tgt, T, SupervisedConfig(fcgf=TINY), np.random.default_rng(0))
+    assert len(item.pairs) > 1000
+    residual = item.points_src_in_tgt[item.pairs[:, 0]] - item.points_tgt[item.pairs[:, 1]]
+    assert torch.linalg.norm(residual, dim=1).max() <= 0.45 * 1.2 + 1e-6  # radius scales with the augmentation
+
+
+def test_epochs_log_checkpoint_and_resume(train_archive, tmp_path):
+    config = SupervisedConfig(fcgf=TINY, epochs=2, max_pairs_per_epoch=2, i_end=3, val_pairs_per_bin=1)
+    logs = SupervisedTrainer(train_archive, tmp_path, config).run()
+    assert [log.epoch for log in logs] == [0, 1] and all(0 <= log.val_rho5 <= 1 for log in logs)
+    rows = list(csv.DictReader((tmp_path / METRICS_CSV).open()))
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    assert (tmp_path / "tensorboard").is_dir() and any((tmp_path / "tensorboard").iterdir())
+    # a longer run in the same folder resumes after the last finished epoch
+    longer = SupervisedTrainer(train_archive, tmp_path, config.model_copy(update={"epochs": 3}))
+    assert longer.start_epoch == 2
+    assert [log.epoch for log in longer.run()] == [2]
+    model, extra = load_checkpoint(tmp_path / LAST_CHECKPOINT)
+    assert extra["epoch"] == 2 and model.config == TINY
+    # the checkpoint's features plug into the evaluator by path
+    features = make_features(str(tmp_path / LAST_CHECKPOINT))
+    assert features(train_archive.load("06", 0).points).descriptors.shape[1] == TINY.out_channels
+
+
+def test_resuming_with_another_network_is_refused(train_archive, tmp_path):
+    config = SupervisedConfig(fcgf=TINY, epochs=1, max_pairs_per_epoch=1, val_pairs_per_bin=1)
+    SupervisedTrainer(train_archive, tmp_path, config).run()
+    wider = config.model_copy(update={"fcgf": TINY.model_copy(update={"out_channels": 16})})
+    with pytest.raises(ValueError, match="another FCGF config"):
+        SupervisedTrainer(train_archive, tmp_path, wider)
