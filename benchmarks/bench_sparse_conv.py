@@ -3,7 +3,8 @@
 Inputs: batches of two real scans voxelised at 0.3 m, the KITTI HDL-64E scan (28,749 voxels) and the Argoverse 2
 sweep 0 (25,962 voxels), each cropped to its N/2 voxels nearest the sensor (horizontal range), so a row of N voxels
 is a realistic two-cloud training batch. Kernel maps are timed on their own (a fresh coordinate manager per run);
-the layer and network timings reuse built maps. Each time is the median of ``--repeats`` runs after one warm-up.
+the layer and network timings reuse built maps. Each time is the median of ``--repeats`` runs after one warm-up;
+"(best)" is the fastest FCGF forward+backward run (shared machines are noisy).
 
     .venv/bin/python benchmarks/bench_sparse_conv.py [--threads 2] [--repeats 5] [--sizes 20000 30000 50000]
 """
@@ -11,6 +12,7 @@ the layer and network timings reuse built maps. Each time is the median of ``--r
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -22,7 +24,8 @@ import torch
 from pipeline.fcgf import FCGFConfig, ResUNetBN2C
 from pipeline.sparse import CoordinateManager, SparseConv3d, SparseTensor, voxelize
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+# ../shared/data beside the project root, as in tests/conftest.py; CAESAR_SHARED_DATA overrides it
+SHARED_DATA = Path(os.environ.get("CAESAR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 SCANS = (
     SHARED_DATA / "semantickitti_scan" / "000000.bin",
     SHARED_DATA / "av2_7fab2350_two_sweeps" / "derived_315966265259836000_xyzi_float32.bin",
@@ -53,14 +56,19 @@ def batch_coords(num_voxels: int) -> torch.Tensor:
     return torch.cat(items)
 
 
-def median_seconds(run: Callable[[], object], repeats: int) -> float:
+def run_times(run: Callable[[], object], repeats: int) -> list[float]:
+    """Seconds of ``repeats`` runs after one warm-up."""
     run()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         run()
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return times
+
+
+def median_seconds(run: Callable[[], object], repeats: int) -> float:
+    return statistics.median(run_times(run, repeats))
 
 
 def time_kernel_maps(coords: torch.Tensor, maps: tuple[tuple[int, int, int], ...], repeats: int) -> float:
@@ -89,8 +97,8 @@ def time_layer(coords: torch.Tensor, repeats: int) -> tuple[float, float]:
     return median_seconds(forward, repeats), median_seconds(forward_backward, repeats)
 
 
-def time_fcgf(model: ResUNetBN2C, coords: torch.Tensor, repeats: int) -> tuple[float, float]:
-    """Forward (eval, no grad) and forward+backward (train mode) of the whole net on built kernel maps."""
+def time_fcgf(model: ResUNetBN2C, coords: torch.Tensor, repeats: int) -> tuple[float, list[float]]:
+    """Forward (eval, no grad; median) and forward+backward (train mode; all runs) of the net on built maps."""
     manager = CoordinateManager(coords)
     x = SparseTensor(torch.ones(len(coords), 1), 1, manager)
     projection = torch.randn(len(coords), model.config.out_channels)
@@ -106,7 +114,7 @@ def time_fcgf(model: ResUNetBN2C, coords: torch.Tensor, repeats: int) -> tuple[f
         (model(x).features * projection).sum().backward()
 
     forward()  # builds and caches the kernel maps
-    return median_seconds(forward, repeats), median_seconds(forward_backward, repeats)
+    return median_seconds(forward, repeats), run_times(forward_backward, repeats)
 
 
 def main() -> None:
@@ -122,7 +130,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, median of {args.repeats} runs, seconds")
     header = (
         f"{'voxels':>7} | {'layer fwd':>9} {'layer f+b':>9} {'layer map':>9} | "
-        f"{'FCGF maps':>9} {'FCGF fwd':>9} {'FCGF f+b':>9} {'f+b+maps':>9}"
+        f"{'FCGF maps':>9} {'FCGF fwd':>9} {'FCGF f+b':>9} {'(best)':>7} {'f+b+maps':>9}"
     )
     print(header)
     print("-" * len(header))
@@ -131,10 +139,12 @@ def main() -> None:
         layer_map = time_kernel_maps(coords, ((1, 1, 3),), args.repeats)
         layer_forward, layer_both = time_layer(coords, args.repeats)
         fcgf_maps = time_kernel_maps(coords, FCGF_MAPS, args.repeats)
-        fcgf_forward, fcgf_both = time_fcgf(model, coords, args.repeats)
+        fcgf_forward, fcgf_both_runs = time_fcgf(model, coords, args.repeats)
+        fcgf_both = statistics.median(fcgf_both_runs)
         print(
             f"{num_voxels:>7} | {layer_forward:9.4f} {layer_both:9.4f} {layer_map:9.4f} | "
-            f"{fcgf_maps:9.4f} {fcgf_forward:9.4f} {fcgf_both:9.4f} {fcgf_maps + fcgf_both:9.4f}"
+            f"{fcgf_maps:9.4f} {fcgf_forward:9.4f} {fcgf_both:9.4f} {min(fcgf_both_runs):7.4f} "
+            f"{fcgf_maps + fcgf_both:9.4f}"
         )
 
 

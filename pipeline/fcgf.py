@@ -67,8 +67,8 @@ class BasicBlockBN(nn.Module):
 class ResUNetBN2C(nn.Module):
     """FCGF's sparse residual UNet; module names follow the original so that state dicts read the same.
 
-    Encoder: conv1 (k ``conv1_kernel_size``, stride 1), conv2..conv4 (k3, stride 2), each + BN + BasicBlock + ReLU.
-    Decoder: conv4_tr..conv2_tr (transposed k3, stride 2) + BN + BasicBlock + ReLU, each concatenated
+    Encoder: conv1 (k ``conv1_kernel_size``, stride 1), conv2..conv4 (k3, stride 2), each + BN + BasicBlock (which
+    ends in a ReLU). Decoder: conv4_tr..conv2_tr (transposed k3, stride 2) + BN + BasicBlock, each concatenated
     [upsampled, skip] with the encoder output of its level; conv1_tr (1x1) + ReLU; final 1x1 conv with bias.
     No bias elsewhere. Forward: SparseTensor at stride 1, features (M, in_channels) -> features (M, out_channels).
     """
@@ -107,15 +107,16 @@ class ResUNetBN2C(nn.Module):
                 f"expected a stride-1 tensor with {self.config.in_channels} feature channels, "
                 f"got stride {x.stride} with {x.features.shape[1]}"
             )
-        # encoder: the block outputs (already ReLU-ed) are the skips
+        # encoder; a block ends in a ReLU, so its output is both the next input and the skip (FCGF's extra
+        # relu(block(...)) is the identity there and is left out)
         out_s1 = self.block1(self.norm1(self.conv1(x)))
-        out_s2 = self.block2(self.norm2(self.conv2(relu(out_s1))))
-        out_s4 = self.block3(self.norm3(self.conv3(relu(out_s2))))
-        out_s8 = self.block4(self.norm4(self.conv4(relu(out_s4))))
+        out_s2 = self.block2(self.norm2(self.conv2(out_s1)))
+        out_s4 = self.block3(self.norm3(self.conv3(out_s2)))
+        out_s8 = self.block4(self.norm4(self.conv4(out_s4)))
         # decoder: upsample, then concatenate [upsampled, skip]
-        out = relu(self.block4_tr(self.norm4_tr(self.conv4_tr(relu(out_s8)))))
-        out = relu(self.block3_tr(self.norm3_tr(self.conv3_tr(cat(out, out_s4)))))
-        out = relu(self.block2_tr(self.norm2_tr(self.conv2_tr(cat(out, out_s2)))))
+        out = self.block4_tr(self.norm4_tr(self.conv4_tr(out_s8)))
+        out = self.block3_tr(self.norm3_tr(self.conv3_tr(cat(out, out_s4))))
+        out = self.block2_tr(self.norm2_tr(self.conv2_tr(cat(out, out_s2))))
         out = self.final(relu(self.conv1_tr(cat(out, out_s1))))
         if self.config.normalize_feature:
             return out.replace_features(F.normalize(out.features, dim=1))

@@ -91,14 +91,14 @@ class KernelMap:
     @cached_property
     def neighbour_table(self) -> torch.Tensor:
         """(num_out, K) int64: the input row of each (output, offset), ``num_in`` where there is none; cached."""
-        device = self.in_index.device
-        table = torch.full((self.kernel_volume, self.num_out), self.num_in, dtype=torch.int64, device=device)
+        device, kernel_volume = self.in_index.device, self.kernel_volume
+        table = torch.full((self.num_out * kernel_volume,), self.num_in, dtype=torch.int64, device=device)
         counts = torch.tensor(self.offset_counts, device=device)
-        offset_of_pair = torch.repeat_interleave(torch.arange(self.kernel_volume, device=device), counts)
-        table[offset_of_pair, self.out_index] = self.in_index
+        offset_of_pair = torch.repeat_interleave(torch.arange(kernel_volume, device=device), counts)
+        table[self.out_index * kernel_volume + offset_of_pair] = self.in_index
         if self.identity_offset is not None:
-            table[self.identity_offset] = torch.arange(self.num_out, device=device)
-        return table.t().contiguous()
+            table[self.identity_offset :: kernel_volume] = torch.arange(self.num_out, device=device)
+        return table.view(self.num_out, kernel_volume)
 
 
 def build_kernel_map(
@@ -116,28 +116,31 @@ def build_kernel_map(
     Keys along z are consecutive integers, so for each (dx, dy) column of the kernel one binary search finds the
     first input at or after (dx, dy, lo), and the inputs at dz = lo..lo+k-1 can only be the next k sorted keys.
     """
-    offsets = kernel_offsets(kernel_size, base_keys_out.device)  # (K, 3), z fastest
-    num_in, num_out, kernel_volume = len(sorted_keys_in), len(base_keys_out), len(offsets)
+    device = base_keys_out.device
+    offsets = kernel_offsets(kernel_size, device)  # (K, 3), z fastest
+    num_in, num_out = len(sorted_keys_in), len(base_keys_out)
     low = -((kernel_size - 1) // 2)
     identity_offset = -low * (kernel_size**2 + kernel_size + 1) if skip_identity else None
-    # table[k * N_out + o]: input row at offset k of output o, num_in where there is none
-    table = torch.full((kernel_volume * num_out,), num_in, dtype=torch.int64, device=base_keys_out.device)
-    if num_in > 0:
-        window = torch.arange(kernel_size, device=base_keys_out.device)
-        for column, column_key in enumerate(offset_keys(offsets[::kernel_size]).tolist()):
+    in_parts, out_parts, counts = [], [], []
+    window = torch.arange(kernel_size, device=device)
+    for column, column_key in enumerate(offset_keys(offsets[::kernel_size]).tolist()):
+        # column_table[dz * N_out + o]: input row at (dx, dy, lo + dz) of output o, num_in where there is none
+        column_table = torch.full((kernel_size * num_out,), num_in, dtype=torch.int64, device=device)
+        if num_in > 0:
             starts = base_keys_out + column_key  # (N_out,) keys at (dx, dy, lo)
-            positions = (torch.searchsorted(sorted_keys_in, starts)[:, None] + window).view(-1)  # (N_out * k,)
+            positions = torch.searchsorted(sorted_keys_in, starts)[:, None] + window  # (N_out, k) candidates
             in_range = positions < num_in
             positions.clamp_(max=num_in - 1)
-            dz = sorted_keys_in[positions] - starts.repeat_interleave(kernel_size)  # z offset - lo, >= 0
-            hits = (in_range & (dz < kernel_size)).nonzero().squeeze(1)
-            out_rows = hits // kernel_size
-            table[(column * kernel_size + dz[hits]) * num_out + out_rows] = order_in[positions[hits]]
-    if identity_offset is not None:
-        table[identity_offset * num_out : (identity_offset + 1) * num_out] = num_in
-    # flat positions in row-major order: grouped by offset, outputs ascending
-    found = (table < num_in).nonzero().squeeze(1)
-    offset_row = found // num_out
-    in_index, out_index = table[found], found - offset_row * num_out
-    counts = tuple(torch.bincount(offset_row, minlength=kernel_volume).tolist())
-    return KernelMap(in_index, out_index, counts, identity_offset, num_in, num_out)
+            dz = sorted_keys_in[positions] - starts[:, None]  # (N_out, k): z offset - lo of each candidate, >= 0
+            out_rows, candidates = (in_range & (dz < kernel_size)).nonzero(as_tuple=True)
+            column_table[dz[out_rows, candidates] * num_out + out_rows] = order_in[positions[out_rows, candidates]]
+        if identity_offset is not None and identity_offset // kernel_size == column:
+            identity_dz = identity_offset % kernel_size
+            column_table[identity_dz * num_out : (identity_dz + 1) * num_out] = num_in
+        found = (column_table < num_in).nonzero().squeeze(1)  # ascending: grouped by dz, outputs ascending
+        dz_of_pair = found // num_out
+        in_parts.append(column_table[found])
+        out_parts.append(found - dz_of_pair * num_out)
+        counts.append(torch.bincount(dz_of_pair, minlength=kernel_size))
+    offset_counts = tuple(torch.cat(counts).tolist())
+    return KernelMap(torch.cat(in_parts), torch.cat(out_parts), offset_counts, identity_offset, num_in, num_out)

@@ -79,7 +79,14 @@ def test_positive_pairs_match_brute_force() -> None:
     assert positive_pairs(src, tgt + 100.0, 0.45).shape == (0, 2)
 
 
-def reference_loss(f_src, f_tgt, p_src, p_tgt, pairs, config) -> float:  # type: ignore[no-untyped-def]
+def reference_loss(
+    f_src: np.ndarray,
+    f_tgt: np.ndarray,
+    p_src: np.ndarray,
+    p_tgt: np.ndarray,
+    pairs: np.ndarray,
+    config: HardestContrastiveConfig,
+) -> float:
     """The loss written out per anchor, for inputs small enough that nothing is sampled."""
     pos = [max(float(((f_src[i] - f_tgt[j]) ** 2).sum()) - config.positive_margin, 0.0) for i, j in pairs]
     directions = []
@@ -102,8 +109,9 @@ def test_loss_matches_a_per_anchor_reference() -> None:
     f_src, f_tgt = rng.normal(size=(30, 8)), rng.normal(size=(40, 8))
     pairs = positive_pairs(p_src, p_tgt, 0.45)
     config = HardestContrastiveConfig(num_positive_pairs=10_000, pool_size=10_000)
+    f_src_t, f_tgt_t, p_src_t, p_tgt_t, pairs_t = (torch.from_numpy(a) for a in (f_src, f_tgt, p_src, p_tgt, pairs))
     loss = hardest_contrastive_loss(
-        *(torch.from_numpy(a) for a in (f_src, f_tgt, p_src, p_tgt, pairs)), config, torch.Generator().manual_seed(0)
+        f_src_t, f_tgt_t, p_src_t, p_tgt_t, pairs_t, config, torch.Generator().manual_seed(0)
     )
     assert loss.total.item() == pytest.approx(reference_loss(f_src, f_tgt, p_src, p_tgt, pairs, config), rel=1e-9)
     assert loss.total.item() == pytest.approx(loss.positive.item() + loss.negative.item())
@@ -116,13 +124,13 @@ def test_loss_is_safe_without_pairs_or_negatives() -> None:
     no_pairs = hardest_contrastive_loss(
         features, features, points, points, torch.zeros(0, 2, dtype=torch.int64), config, torch.Generator()
     )
-    no_pairs.total.backward()
-    assert no_pairs.total.item() == 0.0 and torch.equal(features.grad, torch.zeros(20, 8))
+    (grad,) = torch.autograd.grad(no_pairs.total, [features])
+    assert no_pairs.total.item() == 0.0 and torch.equal(grad, torch.zeros(20, 8))
     # every point at one place: each pool voxel is a positive of every anchor, so no negative term
     pairs = torch.stack([torch.arange(20), torch.arange(20)], dim=1)
     all_positive = hardest_contrastive_loss(features, features, points, points, pairs, config, torch.Generator())
-    all_positive.total.backward()
-    assert all_positive.negative.item() == 0.0 and torch.isfinite(features.grad).all()
+    (grad,) = torch.autograd.grad(all_positive.total, [features])
+    assert all_positive.negative.item() == 0.0 and torch.isfinite(grad).all()
 
 
 def test_loss_decreases_when_overfitting_one_pair() -> None:
