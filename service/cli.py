@@ -8,10 +8,10 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from service.cli_common import open_archive_option, select_sequences
 from service.cli_seg import seg_app
 
 if TYPE_CHECKING:
-    from pipeline.archives.base import Archive
     from pipeline.synth.archive import SynthConfig
 
 app = typer.Typer(name="caesar", no_args_is_help=True, add_completion=False, help="CAESAR pseudo-label service")
@@ -41,29 +41,6 @@ SplitOpt = Annotated[
 SeedOpt = Annotated[int, typer.Option(help="random seed (pairs and estimator)")]
 
 
-def _open(dataset: Dataset, root: Path) -> Archive:
-    from pipeline.archives import ArchiveError, open_archive
-
-    try:
-        return open_archive(dataset.value, root)
-    except ArchiveError as error:
-        raise typer.BadParameter(str(error), param_hint="--root") from None
-
-
-def _sequences(archive: Archive, sequences: str | None, split: str | None) -> list[str]:
-    if sequences:
-        return [s.strip() for s in sequences.split(",") if s.strip()]
-    if split is None and archive.has_splits:
-        split = "test"
-    try:
-        found = archive.sequences(split)
-    except ValueError as error:
-        raise typer.BadParameter(str(error), param_hint="--split") from None
-    if not found:
-        raise typer.BadParameter(f"no sequences of split {split!r} under {archive.root}", param_hint="--split")
-    return found
-
-
 @app.command()
 def pairs(
     dataset: DatasetOpt = Dataset.kitti,
@@ -84,8 +61,8 @@ def pairs(
     from pipeline.geometry import overlap_ratio
     from pipeline.pairs import pairs_of_archive, write_pairs_csv
 
-    archive = _open(dataset, root)
-    found = pairs_of_archive(archive, _sequences(archive, sequences, split), protocol.value, seed, i_max)
+    archive = open_archive_option(dataset.value, root)
+    found = pairs_of_archive(archive, select_sequences(archive, sequences, split, "test"), protocol.value, seed, i_max)
     if overlap:
         found = [
             replace(
@@ -145,14 +122,14 @@ def evaluate(
         raise typer.BadParameter(str(error)) from None
     except ValueError as error:
         raise typer.BadParameter(str(error), param_hint="--features") from None
-    archive = _open(dataset, root)
+    archive = open_archive_option(dataset.value, root)
     if pairs_file is not None:
         try:
             chosen = attach_ground_truth(archive, read_pairs_csv(pairs_file))
         except ValueError as error:
             raise typer.BadParameter(str(error), param_hint="--pairs") from None
     else:
-        chosen = pairs_of_archive(archive, _sequences(archive, sequences, split), "eval", seed)
+        chosen = pairs_of_archive(archive, select_sequences(archive, sequences, split, "test"), "eval", seed)
     report = run_evaluation(archive, chosen, config, extractor=extractor)
     write_report(report, out)
     typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}"))
@@ -272,7 +249,7 @@ def train_supervised(
         )
     except ValidationError as error:
         raise typer.BadParameter(str(error)) from None
-    archive = _open(dataset, root)
+    archive = open_archive_option(dataset.value, root)
     try:
         trainer = SupervisedTrainer(archive, out, config, device)
     except ValueError as error:

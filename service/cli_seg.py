@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from service.cli_common import open_archive_option, select_sequences
+
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
@@ -32,7 +34,7 @@ def train(
     out: Annotated[Path, typer.Option(help="checkpoint to write; resumed when it exists")],
     dataset: DatasetOpt = "kitti",
     sequences: SequencesOpt = None,
-    split: Annotated[str, typer.Option(help="split used when --sequences is not given")] = "train",
+    split: Annotated[str | None, typer.Option(help="split used when --sequences is not given (default: train)")] = None,
     max_scans: MaxScansOpt = None,
     epochs: Annotated[int, typer.Option(min=1, help="total epochs (a resumed run continues up to this)")] = 5,
     batch_size: Annotated[int, typer.Option(min=1, help="scans per step")] = 2,
@@ -73,8 +75,8 @@ def train(
         )
     except ValidationError as error:
         raise typer.BadParameter(str(error)) from None
-    source = _open(dataset, archive)
-    keys = scan_keys(source, _sequences(source, sequences, split), max_scans)
+    source = open_archive_option(dataset, archive)
+    keys = scan_keys(source, select_sequences(source, sequences, split, "train"), max_scans)
     typer.echo(f"training on {len(keys)} scans of {archive}; checkpoint {out}")
 
     def report(entry: EpochLog) -> None:
@@ -99,7 +101,7 @@ def evaluate(
     dataset: DatasetOpt = "kitti",
     root: Annotated[Path | None, typer.Option(exists=True, file_okay=False, help="labelled archive root")] = None,
     sequences: SequencesOpt = None,
-    split: Annotated[str, typer.Option(help="split used when --sequences is not given")] = "test",
+    split: Annotated[str | None, typer.Option(help="split used when --sequences is not given (default: test)")] = None,
     max_scans: MaxScansOpt = None,
     scan: Annotated[Path | None, typer.Option(exists=True, dir_okay=False, help="one KITTI .bin scan")] = None,
     labels: Annotated[Path | None, typer.Option(exists=True, dir_okay=False, help="its SemanticKITTI .label")] = None,
@@ -122,8 +124,8 @@ def evaluate(
     if scan is not None:
         source, scans = f"{scan}", iter([_read_scan(scan, labels)])
     elif root is not None:
-        archive = _open(dataset, root)
-        keys = _archive_keys(archive, _sequences(archive, sequences, split), max_scans)
+        archive = open_archive_option(dataset, root)
+        keys = _archive_keys(archive, select_sequences(archive, sequences, split, "test"), max_scans)
         source, scans = f"{root} ({len(keys)} scans)", (archive.load(*key) for key in keys)
     try:
         scores, per_scan = evaluate_segmenter(model, scans)
@@ -164,27 +166,6 @@ def _options(items: list[str]) -> dict[str, Any]:
         except json.JSONDecodeError:
             options[key.strip()] = value
     return options
-
-
-def _open(dataset: str, root: Path) -> Archive:
-    from pipeline.archives import ArchiveError, open_archive
-
-    try:
-        return open_archive(dataset, root)
-    except (ArchiveError, ValueError) as error:
-        raise typer.BadParameter(str(error), param_hint="--dataset/--root/--archive") from None
-
-
-def _sequences(archive: Archive, sequences: str | None, split: str) -> list[str]:
-    if sequences:
-        return list(_names(sequences))
-    try:
-        found = archive.sequences(split if archive.has_splits else None)
-    except ValueError as error:
-        raise typer.BadParameter(str(error), param_hint="--split") from None
-    if not found:
-        raise typer.BadParameter(f"no sequences of split {split!r} under {archive.root}", param_hint="--split")
-    return found
 
 
 def _archive_keys(archive: Archive, sequences: list[str], max_scans: int | None) -> list[tuple[str, int]]:

@@ -1,0 +1,36 @@
+"""Option handling shared by the CLI command groups: opening an archive and choosing its sequences."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import typer
+
+if TYPE_CHECKING:
+    from pipeline.archives.base import Archive
+
+
+def open_archive_option(dataset: str, root: Path) -> Archive:
+    """The archive named by ``--dataset`` / ``--root``; bad input is a usage error naming them."""
+    from pipeline.archives import ArchiveError, open_archive
+
+    try:
+        return open_archive(dataset, root)
+    except (ArchiveError, ValueError) as error:
+        raise typer.BadParameter(str(error), param_hint="--dataset/--root") from None
+
+
+def select_sequences(archive: Archive, sequences: str | None, split: str | None, default_split: str) -> list[str]:
+    """``--sequences`` as given, else the sequences of ``--split`` (``default_split`` for archives with splits)."""
+    if sequences:
+        return [s.strip() for s in sequences.split(",") if s.strip()]
+    if split is None and archive.has_splits:
+        split = default_split
+    try:
+        found = archive.sequences(split)
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--split") from None
+    if not found:
+        raise typer.BadParameter(f"no sequences of split {split!r} under {archive.root}", param_hint="--split")
+    return found
