@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from tqdm import tqdm
 
 from pipeline.archives.base import Archive, ArchiveError
+from pipeline.atomic import atomic_path
 from pipeline.metrics import DISTANCE_BINS, RecallSummary, is_success, pose_errors, summarize
 from pipeline.pairs import limit_per_bin
 from pipeline.registration import (
@@ -143,11 +144,8 @@ def _register(cache: _FeatureCache, estimator: Estimator, pair: ScanPair, seed: 
 
 def write_report(report: EvalReport, path: str | Path) -> None:
     """Write the report as JSON (tmp + replace, so a reader never sees half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(report.to_json(), indent=1, allow_nan=False))
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(report.to_json(), indent=1, allow_nan=False))
 
 
 def format_recall_table(summary: RecallSummary, title: str = "") -> str:

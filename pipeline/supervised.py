@@ -9,6 +9,7 @@ and a checkpoint; a run resumes from its last checkpoint.
 from __future__ import annotations
 
 import csv
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.archives.base import Archive
+from pipeline.atomic import atomic_path
 from pipeline.fcgf import (
     FCGFConfig,
     HardestContrastiveConfig,
@@ -274,10 +276,10 @@ class SupervisedTrainer:
             "scheduler": self.scheduler.state_dict(),
             "train_config": self.config.model_dump(mode="json"),
         }
-        save_checkpoint(self.out_dir / f"epoch_{log.epoch:03d}.pt", self.model, extra)
-        tmp = self.out_dir / (LAST_CHECKPOINT + ".tmp")
-        save_checkpoint(tmp, self.model, extra)
-        tmp.replace(self.out_dir / LAST_CHECKPOINT)
+        epoch_path = self.out_dir / f"epoch_{log.epoch:03d}.pt"
+        save_checkpoint(epoch_path, self.model, extra)
+        with atomic_path(self.out_dir / LAST_CHECKPOINT) as tmp:  # the same bytes, not a second serialisation
+            shutil.copyfile(epoch_path, tmp)
 
 
 def _csv_value(value: int | float) -> str:

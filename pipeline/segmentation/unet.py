@@ -12,7 +12,6 @@ weights, for resuming).
 from __future__ import annotations
 
 import csv
-import os
 import pickle
 import time
 from collections.abc import Callable, Sequence
@@ -27,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from torch import nn
 
 from pipeline.archives.base import Archive
+from pipeline.atomic import atomic_path
 from pipeline.fcgf import BasicBlockBN
 from pipeline.segmentation.base import SegmenterError, SegmenterOutput, register_segmenter
 from pipeline.sparse import (
@@ -459,9 +459,8 @@ def save_unet_checkpoint(path: str | Path, model: SegUNet, state: TrainState | N
             "optimizer": state.optimizer_state,
             "class_weights": state.class_weights.cpu(),
         }
-    temporary = path.with_name(path.name + ".tmp")
-    torch.save(payload, temporary)
-    os.replace(temporary, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
 
 
 def load_unet_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> tuple[SegUNet, TrainState | None]:

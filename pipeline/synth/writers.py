@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.archives.nuscenes import LIDAR_CHANNEL
+from pipeline.atomic import atomic_path
 from pipeline.geometry import invert
 from pipeline.synth.frame import SynthFrame
 
@@ -222,8 +222,5 @@ def _check_frame(frame: SynthFrame, where: str) -> None:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    """Write to ``<name>.tmp`` beside ``path`` and rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
