@@ -49,6 +49,10 @@ class FCGFConfig(BaseModel):
         return value
 
 
+SMALL_FCGF = FCGFConfig(encoder_channels=(16, 32, 64, 96), decoder_channels=(32, 32, 32, 64))
+"""A narrow variant (about 1.7 M parameters) for CPU runs, the demo and tests."""
+
+
 class BasicBlockBN(nn.Module):
     """Two k3 submanifold convs with BatchNorm and an identity residual: relu(bn(conv(relu(bn(conv(x))))) + x)."""
 

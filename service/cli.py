@@ -209,9 +209,6 @@ def demo(
     typer.echo(f"\nreports: {out}/report_kitti.json, {out}/report_nuscenes.json")
 
 
-SMALL_FCGF = {"encoder_channels": (16, 32, 64, 96), "decoder_channels": (32, 32, 32, 64)}
-
-
 @app.command("train-supervised")
 def train_supervised(
     dataset: DatasetOpt = Dataset.kitti,
@@ -233,12 +230,12 @@ def train_supervised(
     import yaml
     from pydantic import ValidationError
 
-    from pipeline.fcgf import FCGFConfig
+    from pipeline.fcgf import SMALL_FCGF, FCGFConfig
     from pipeline.supervised import SupervisedConfig, SupervisedTrainer
 
     try:
         config = SupervisedConfig(
-            fcgf=FCGFConfig(**SMALL_FCGF) if small else FCGFConfig(),
+            fcgf=SMALL_FCGF if small else FCGFConfig(),
             epochs=epochs,
             progressive=progressive,
             i_end=i_end,

@@ -1,0 +1,83 @@
+"""What a labeler consumes for one cloud: teacher features and segmenter outputs at voxel level.
+
+Every voxel is represented by one raw point (``voxel_to_point``), so labels chosen among voxels map back to
+raw-point indices of the scan without loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pipeline.fcgf import ResUNetBN2C
+from pipeline.segmentation.base import SegmenterOutput
+from pipeline.sparse import SparseTensor, voxelize
+
+
+@dataclass(frozen=True)
+class CloudInput:
+    """One scan as the labeler sees it; M voxels, all tensors on the labeler's device."""
+
+    points: np.ndarray  # (N, 3) float32 raw points, sensor frame
+    voxel_coords: torch.Tensor  # (M, 4) int64 (batch 0, x, y, z) at the teacher's voxel size
+    voxel_to_point: np.ndarray  # (M,) int64 representative raw point of each voxel
+    positions: torch.Tensor  # (M, 3) float32 the representative points, sensor frame
+    features: torch.Tensor  # (M, d_geo) float32 teacher features F_geo, L2-normalised
+    sem_embeddings: torch.Tensor | None  # (M, d_sem) float32 F_sem at the representative points
+    sem_probabilities: torch.Tensor | None  # (M, C) float32 softmax of F_sem's logits
+
+    @property
+    def num_voxels(self) -> int:
+        return len(self.voxel_to_point)
+
+    @property
+    def has_semantics(self) -> bool:
+        return self.sem_embeddings is not None and self.sem_probabilities is not None
+
+
+@dataclass(frozen=True)
+class PairInput:
+    """A source -> target pair; the labeler estimates T_target_source itself (no ground truth here)."""
+
+    source: CloudInput
+    target: CloudInput
+
+
+def prepare_cloud(
+    points: np.ndarray,
+    teacher: ResUNetBN2C,
+    semantics: SegmenterOutput | None,
+    device: torch.device | str = "cpu",
+) -> CloudInput:
+    """Voxelise ``points`` (N, 3) at the teacher's voxel size, run the teacher in eval mode, attach F_sem."""
+    voxels = voxelize(points, teacher.config.voxel_size, device=device)
+    ones = torch.ones(len(voxels.coords), teacher.config.in_channels, device=device)
+    was_training = teacher.training
+    teacher.eval()
+    with torch.no_grad():
+        features = teacher(SparseTensor.from_coords(voxels.coords, ones)).features.float()
+    teacher.train(was_training)
+    voxel_to_point = voxels.voxel_to_point.cpu().numpy()
+    sem_embeddings = sem_probabilities = None
+    if semantics is not None:
+        if semantics.num_points != len(points):
+            raise ValueError(f"segmenter output has {semantics.num_points} points, the scan {len(points)}")
+        sem_embeddings = torch.from_numpy(semantics.embeddings[voxel_to_point]).float().to(device)
+        sem_probabilities = torch.from_numpy(semantics.probabilities()[voxel_to_point]).float().to(device)
+    return CloudInput(
+        points=points,
+        voxel_coords=voxels.coords,
+        voxel_to_point=voxel_to_point,
+        positions=torch.from_numpy(points[voxel_to_point].astype(np.float32)).to(device),
+        features=features,
+        sem_embeddings=sem_embeddings,
+        sem_probabilities=sem_probabilities,
+    )
+
+
+def raw_index(cloud: CloudInput, voxel_rows: torch.Tensor | np.ndarray) -> np.ndarray:
+    """(K,) int32 raw-point indices of voxel rows of ``cloud``."""
+    rows = voxel_rows.cpu().numpy() if isinstance(voxel_rows, torch.Tensor) else np.asarray(voxel_rows)
+    return cloud.voxel_to_point[rows.astype(np.int64)].astype(np.int32)

@@ -1,0 +1,33 @@
+"""Feature-space nearest neighbours by chunked matmul + topk (faster than tree search at d = 32 on the CPU)."""
+
+from __future__ import annotations
+
+import torch
+
+DEFAULT_CHUNK = 4096  # query rows per matmul: 4096 x 20k float32 similarities is 320 MB
+
+
+def feature_topk(
+    queries: torch.Tensor, keys: torch.Tensor, k: int, chunk: int = DEFAULT_CHUNK
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k most similar keys of every query by dot product (cosine for L2-normalised features).
+
+    queries (A, d), keys (B, d) -> (similarities (A, k) descending, indices (A, k) int64 into keys).
+    """
+    if k > len(keys):
+        raise ValueError(f"top-{k} needs at least {k} keys, got {len(keys)}")
+    sims, idx = [], []
+    for first in range(0, len(queries), chunk):
+        block = queries[first : first + chunk] @ keys.T  # (chunk, B)
+        top = torch.topk(block, k, dim=1)
+        sims.append(top.values)
+        idx.append(top.indices)
+    if not sims:
+        return queries.new_zeros((0, k)), torch.zeros((0, k), dtype=torch.int64, device=queries.device)
+    return torch.cat(sims), torch.cat(idx)
+
+
+def mutual_mask(nn_src_to_tgt: torch.Tensor, nn_tgt_to_src: torch.Tensor) -> torch.Tensor:
+    """(A,) bool: source row i is mutual when the target's nearest source of its nearest target is i."""
+    rows = torch.arange(len(nn_src_to_tgt), device=nn_src_to_tgt.device)
+    return nn_tgt_to_src[nn_src_to_tgt] == rows

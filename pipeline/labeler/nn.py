@@ -1,0 +1,66 @@
+"""The plain feature-NN labeler: every source voxel's nearest target voxel in teacher feature space.
+
+The weakest baseline of the paper's comparisons, and a real labeler for the service until the CAESAR one runs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.labeler.base import register_labeler
+from pipeline.labeler.inputs import PairInput, raw_index
+from pipeline.labeler.knn import feature_topk, mutual_mask
+from schemas.labels import PairLabels
+
+MIN_VOXELS = 32  # a cloud with fewer occupied voxels cannot give meaningful labels
+
+
+class NearestNeighbourConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    max_labels: int = Field(5000, ge=1, description="labels kept per pair, the most similar first")
+    mutual: bool = Field(False, description="keep only mutual nearest neighbours")
+
+
+class NearestNeighbourLabeler:
+    needs_semantics = False
+
+    def __init__(self, config: NearestNeighbourConfig) -> None:
+        self.config = config
+
+    def label_batch(self, batch: Sequence[PairInput]) -> list[PairLabels]:
+        return [self.label_pair(pair) for pair in batch]
+
+    def label_pair(self, pair: PairInput) -> PairLabels:
+        start = time.perf_counter()
+        src, tgt = pair.source, pair.target
+        if min(src.num_voxels, tgt.num_voxels) < MIN_VOXELS:
+            return PairLabels.failed(
+                f"too few points: {src.num_voxels} source and {tgt.num_voxels} target voxels (< {MIN_VOXELS})"
+            )
+        sim, nn = feature_topk(src.features, tgt.features, 1)
+        sim, nn = sim[:, 0], nn[:, 0]
+        keep = torch.ones_like(sim, dtype=torch.bool)
+        if self.config.mutual:
+            _, nn_back = feature_topk(tgt.features, src.features, 1)
+            keep = mutual_mask(nn, nn_back[:, 0])
+        rows = torch.nonzero(keep).flatten()
+        rows = rows[torch.argsort(sim[rows], descending=True, stable=True)][: self.config.max_labels]
+        weights = ((sim[rows] + 1) / 2).clamp(0, 1).cpu().numpy().astype(np.float32)
+        return PairLabels(
+            status="ok",
+            source_index=raw_index(src, rows),
+            target_index=raw_index(tgt, nn[rows]),
+            weights=weights,
+            n_proposals=len(sim),
+            timings=(("select", time.perf_counter() - start),),
+        )
+
+
+@register_labeler("nn", NearestNeighbourConfig)
+def _make(config: NearestNeighbourConfig) -> NearestNeighbourLabeler:
+    return NearestNeighbourLabeler(config)

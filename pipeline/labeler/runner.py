@@ -1,0 +1,91 @@
+"""Labeling scan pairs of an archive: read, describe with the teacher, segment, label; one result per pair.
+
+This is what a worker calls. A pair whose scans cannot be read or described becomes a failed PairLabels with
+the reason, so one corrupt scan never stops a shard.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import torch
+
+from pipeline.archives.base import Archive, ArchiveError
+from pipeline.fcgf import SMALL_FCGF, FCGFConfig, ResUNetBN2C, load_checkpoint
+from pipeline.labeler.base import Labeler
+from pipeline.labeler.inputs import CloudInput, PairInput, prepare_cloud
+from pipeline.segmentation.base import Segmenter, SegmenterError
+from schemas.labels import PairLabels
+from schemas.scan import Scan, ScanPair
+
+
+@dataclass(frozen=True)
+class LabeledPair:
+    """A pair, its two scans' content hashes, and its labels."""
+
+    pair: ScanPair
+    source_hash: str
+    target_hash: str
+    labels: PairLabels
+
+
+def build_teacher(
+    checkpoint: str | None, random_seed: int = 0, small: bool = False, device: str = "cpu"
+) -> ResUNetBN2C:
+    """The teacher in eval mode: a checkpoint, or a seeded random init (the loop's epoch-0 teacher)."""
+    if checkpoint is not None:
+        model, _ = load_checkpoint(checkpoint, device)
+        return model
+    torch.manual_seed(random_seed)
+    return ResUNetBN2C(SMALL_FCGF if small else FCGFConfig()).to(device).eval()
+
+
+class PairLabelingRunner:
+    """Owns a teacher, an optional segmenter and a labeler; ``label(archive, pairs)`` labels a shard."""
+
+    def __init__(
+        self, teacher: ResUNetBN2C, labeler: Labeler, segmenter: Segmenter | None = None, device: str = "cpu"
+    ) -> None:
+        if labeler.needs_semantics and segmenter is None:
+            raise ValueError("this labeler needs a segmenter (F_sem), none was given")
+        self.teacher, self.labeler, self.segmenter, self.device = teacher, labeler, segmenter, device
+
+    def label(self, archive: Archive, pairs: Sequence[ScanPair]) -> list[LabeledPair]:
+        """Label ``pairs`` as one batch (SATR adapts per batch); the result is in the order of ``pairs``."""
+        prepared: list[tuple[int, PairInput, tuple[tuple[str, float], ...]]] = []
+        results: list[LabeledPair | None] = [None] * len(pairs)
+        hashes: list[tuple[str, str]] = [("", "")] * len(pairs)
+        for i, pair in enumerate(pairs):
+            try:
+                source, target = archive.load(pair.sequence, pair.source), archive.load(pair.sequence, pair.target)
+            except (ArchiveError, OSError, KeyError, ValueError) as error:
+                results[i] = LabeledPair(pair, "", "", PairLabels.failed(f"unreadable scan: {error}"))
+                continue
+            hashes[i] = (source.content_hash, target.content_hash)
+            try:
+                inputs, timings = self._prepare(source, target)
+            except (SegmenterError, ValueError, RuntimeError) as error:
+                results[i] = LabeledPair(pair, *hashes[i], PairLabels.failed(f"cannot describe the scans: {error}"))
+                continue
+            prepared.append((i, inputs, timings))
+        labels = self.labeler.label_batch([inputs for _, inputs, _ in prepared]) if prepared else []
+        for (i, _, timings), pair_labels in zip(prepared, labels, strict=True):
+            pair_labels = replace(pair_labels, timings=timings + pair_labels.timings)
+            results[i] = LabeledPair(pairs[i], *hashes[i], pair_labels)
+        return [r for r in results if r is not None]
+
+    def _prepare(self, source: Scan, target: Scan) -> tuple[PairInput, tuple[tuple[str, float], ...]]:
+        start = time.perf_counter()
+        semantics = [None, None]
+        if self.labeler.needs_semantics and self.segmenter is not None:
+            semantics = [self.segmenter(source), self.segmenter(target)]
+        segmented = time.perf_counter()
+        clouds: list[CloudInput] = [
+            prepare_cloud(scan.points, self.teacher, sem, self.device)
+            for scan, sem in zip((source, target), semantics, strict=True)
+        ]
+        described = time.perf_counter()
+        timings = (("segment", segmented - start), ("describe", described - segmented))
+        return PairInput(clouds[0], clouds[1]), timings
