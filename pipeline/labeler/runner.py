@@ -16,7 +16,7 @@ from pipeline.archives.base import Archive, ArchiveError
 from pipeline.fcgf import SMALL_FCGF, FCGFConfig, ResUNetBN2C, load_checkpoint
 from pipeline.labeler.base import Labeler
 from pipeline.labeler.inputs import CloudInput, PairInput, prepare_cloud
-from pipeline.segmentation.base import Segmenter, SegmenterError
+from pipeline.segmentation.base import Segmenter, SegmenterError, SegmenterOutput
 from schemas.labels import PairLabels
 from schemas.scan import Scan, ScanPair
 
@@ -78,7 +78,7 @@ class PairLabelingRunner:
 
     def _prepare(self, source: Scan, target: Scan) -> tuple[PairInput, tuple[tuple[str, float], ...]]:
         start = time.perf_counter()
-        semantics = [None, None]
+        semantics: list[SegmenterOutput | None] = [None, None]
         if self.labeler.needs_semantics and self.segmenter is not None:
             semantics = [self.segmenter(source), self.segmenter(target)]
         segmented = time.perf_counter()
