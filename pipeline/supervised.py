@@ -104,17 +104,7 @@ def augmented_item(
     rng: np.random.Generator,
 ) -> PairBatchItem:
     """Augment a pair, voxelise both clouds and find the positives under the (augmented) ground truth."""
-    aug = config.augment
-    # rotate the source by T_aug: its points become T_aug p, so the pose becomes T_target_source @ inv(T_aug)
-    R_aug = rotation_about(np.array([0.0, 0.0, 1.0]), np.radians(rng.uniform(-aug.max_yaw_deg, aug.max_yaw_deg)))
-    tilt_axis = np.array([*rng.normal(size=2), 0.0])
-    R_aug = rotation_about(tilt_axis, np.radians(rng.uniform(-aug.max_tilt_deg, aug.max_tilt_deg))) @ R_aug
-    scale = rng.uniform(*aug.scale)
-    src = (points_src.astype(np.float64) @ R_aug.T) * scale + rng.normal(scale=aug.jitter_m, size=points_src.shape)
-    tgt = points_tgt.astype(np.float64) * scale + rng.normal(scale=aug.jitter_m, size=points_tgt.shape)
-    T = T_target_source.copy()
-    T[:3, :3] = T_target_source[:3, :3] @ R_aug.T
-    T[:3, 3] *= scale
+    src, tgt, T, scale = augment_pair(points_src, points_tgt, T_target_source, config.augment, rng)
     vox_src, vox_tgt = voxelize(src, config.fcgf.voxel_size), voxelize(tgt, config.fcgf.voxel_size)
     rep_src = transform_points(T, src[vox_src.voxel_to_point.numpy()])
     rep_tgt = tgt[vox_tgt.voxel_to_point.numpy()]
@@ -126,6 +116,30 @@ def augmented_item(
         torch.from_numpy(rep_tgt.astype(np.float32)),
         torch.from_numpy(pairs),
     )
+
+
+def augment_pair(
+    points_src: np.ndarray,
+    points_tgt: np.ndarray,
+    T_target_source: np.ndarray,
+    aug: AugmentConfig,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(source', target', T_target'_source', scale): a random rotation of the source, a common scale, jitter.
+
+    Point order is kept, so raw-point indices into the inputs index the outputs too.
+    """
+    # rotate the source by T_aug: its points become T_aug p, so the pose becomes T_target_source @ inv(T_aug)
+    R_aug = rotation_about(np.array([0.0, 0.0, 1.0]), np.radians(rng.uniform(-aug.max_yaw_deg, aug.max_yaw_deg)))
+    tilt_axis = np.array([*rng.normal(size=2), 0.0])
+    R_aug = rotation_about(tilt_axis, np.radians(rng.uniform(-aug.max_tilt_deg, aug.max_tilt_deg))) @ R_aug
+    scale = rng.uniform(*aug.scale)
+    src = (points_src.astype(np.float64) @ R_aug.T) * scale + rng.normal(scale=aug.jitter_m, size=points_src.shape)
+    tgt = points_tgt.astype(np.float64) * scale + rng.normal(scale=aug.jitter_m, size=points_tgt.shape)
+    T = T_target_source.copy()
+    T[:3, :3] = T_target_source[:3, :3] @ R_aug.T
+    T[:3, 3] *= scale
+    return src, tgt, T, float(scale)
 
 
 def _batched(coords: Sequence[torch.Tensor]) -> torch.Tensor:

@@ -1,0 +1,1 @@
+"""The student side of the loop: SPD, the EMA teacher, training on label-store epochs."""

@@ -1,0 +1,232 @@
+"""The unsupervised teacher-student loop, one epoch at a time (the paper's training pipeline).
+
+Epoch e: the teacher (random init at e = 0) labels the epoch's training pairs into the store (through the
+injected ``label_epoch``: the service, or the Ray driver in-process), the student trains on that store epoch,
+the teacher is updated (copied from the student while I_max = 1, the first progressive stage; an EMA of the
+student afterwards), and the student is validated on the validation split. Checkpoint selection uses the
+validation split only, never training or test poses. ``loop.json`` records finished epochs: a crashed run
+resumes from the last finished one (the labeling job resumes from its commit records, the student from its
+mid-epoch state).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.archives.base import Archive
+from pipeline.atomic import atomic_path
+from pipeline.fcgf import ResUNetBN2C, describe, load_checkpoint, save_checkpoint
+from pipeline.metrics import feature_match_recall
+from pipeline.pairs import i_max_schedule, limit_per_bin, pairs_of_archive
+from pipeline.segmentation.base import Segmenter
+from pipeline.student.dataset import Unit
+from pipeline.student.ema import copy_into, ema_update
+from pipeline.student.trainer import StudentConfig, StudentTrainer
+
+LOOP_STATE = "loop.json"
+EPOCHS_CSV = "epochs.csv"
+VAL_POINTS = 2000
+
+
+class LoopConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    epochs: int = Field(4, ge=1)
+    i_end: int = Field(11, ge=1, description="I_max at the last epoch (EYOC: 30 on KITTI)")
+    ema_decay: float = Field(0.99, ge=0, le=1, description="teacher <- d * teacher + (1 - d) * student")
+    student: StudentConfig = StudentConfig()
+    val_pairs_per_bin: int = Field(4, ge=1, description="validation pairs per distance bin (feature-match recall)")
+    run_name: str = Field("caesar", pattern=r"^[A-Za-z0-9._-]+$", description="prefix of the teacher versions")
+
+
+@dataclass(frozen=True)
+class LabelRequest:
+    """What the loop asks the labeling side for: one store epoch labeled by one teacher."""
+
+    epoch: int
+    i_max: int
+    teacher_checkpoint: Path
+    teacher_version: str
+
+
+@dataclass(frozen=True)
+class EpochLabels:
+    """A committed store epoch as the loop consumes it, with its quality aggregates (NaN when unknown)."""
+
+    units: Sequence[Unit]
+    read_unit: Callable[[Unit], Any]
+    pairs: int
+    pairs_ok: int
+    mean_gt_inlier_ratio: float  # tIR: the labels' inlier ratio under ground truth (monitoring only)
+    mean_ar_before: float
+    mean_ar_after: float
+    seconds: float
+
+
+@dataclass(frozen=True)
+class EpochRecord:
+    epoch: int
+    i_max: int
+    teacher_version: str
+    teacher_update: str  # "copy" (first stage) or "ema"
+    spd: bool
+    pairs: int
+    pairs_ok: int
+    tir: float
+    ar_before: float
+    ar_after: float
+    loss_reg: float
+    loss_spd: float
+    val_rho1: float
+    val_rho5: float
+    label_seconds: float
+    train_seconds: float
+
+
+class UnsupervisedLoop:
+    """Owns a run folder: teachers/, the student state, student checkpoints, epochs.csv, loop.json."""
+
+    def __init__(
+        self,
+        archive: Archive,
+        out_dir: str | Path,
+        config: LoopConfig,
+        label_epoch: Callable[[LabelRequest], EpochLabels],
+        segmenter: Segmenter | None,
+        device: str = "cpu",
+    ) -> None:
+        self.archive, self.out, self.config = archive, Path(out_dir), config
+        self.label_epoch, self.segmenter, self.device = label_epoch, segmenter, device
+        for sub in ("teachers", "checkpoints"):
+            (self.out / sub).mkdir(parents=True, exist_ok=True)
+        semantic_dim = getattr(segmenter, "embedding_dim", None)
+        self.trainer = StudentTrainer(archive, self.out, config.student, semantic_dim, device)
+        val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.student.seed)
+        self.val_pairs = limit_per_bin(val, config.val_pairs_per_bin)
+        self.records: list[EpochRecord] = self._load_records()
+
+    @property
+    def next_epoch(self) -> int:
+        return len(self.records)
+
+    def i_max(self, epoch: int) -> int:
+        return i_max_schedule(epoch, self.config.epochs, self.config.i_end)
+
+    def teacher_path(self, epoch: int) -> Path:
+        return self.out / "teachers" / f"teacher-e{epoch:03d}.pt"
+
+    def teacher_version(self, epoch: int) -> str:
+        return f"{self.config.run_name}-e{epoch:03d}"
+
+    def run(self, on_epoch: Callable[[EpochRecord], None] | None = None) -> list[EpochRecord]:
+        if self.next_epoch == 0 and not self.teacher_path(0).exists():
+            # epoch 0's teacher: a random init, as the paper allows (no pre-training, no identity-pose prior)
+            torch.manual_seed(self.config.student.seed + 1)
+            save_checkpoint(self.teacher_path(0), ResUNetBN2C(self.config.student.fcgf), {"epoch": -1})
+        for epoch in range(self.next_epoch, self.config.epochs):
+            record = self.run_epoch(epoch)
+            if on_epoch is not None:
+                on_epoch(record)
+        return self.records
+
+    def run_epoch(self, epoch: int) -> EpochRecord:
+        i_max = self.i_max(epoch)
+        first_stage = i_max == 1
+        request = LabelRequest(epoch, i_max, self.teacher_path(epoch), self.teacher_version(epoch))
+        labels = self.label_epoch(request)
+        use_spd = not first_stage  # the first stage trains without SPD (the paper)
+        log = self.trainer.train_epoch(epoch, labels.units, labels.read_unit, self.segmenter, use_spd)
+        assert log is not None  # no early stop was requested
+        teacher, _ = load_checkpoint(self.teacher_path(epoch), self.device)
+        if first_stage:
+            copy_into(teacher, self.trainer.student)
+        else:
+            ema_update(teacher, self.trainer.student, self.config.ema_decay)
+        save_checkpoint(self.teacher_path(epoch + 1), teacher, {"epoch": epoch})
+        rho1, rho5 = self.validate(self.trainer.student)
+        save_checkpoint(self.out / "checkpoints" / f"student-e{epoch:03d}.pt", self.trainer.student, {"epoch": epoch})
+        record = EpochRecord(
+            epoch=epoch,
+            i_max=i_max,
+            teacher_version=request.teacher_version,
+            teacher_update="copy" if first_stage else "ema",
+            spd=use_spd and log.loss_spd == log.loss_spd,
+            pairs=labels.pairs,
+            pairs_ok=labels.pairs_ok,
+            tir=labels.mean_gt_inlier_ratio,
+            ar_before=labels.mean_ar_before,
+            ar_after=labels.mean_ar_after,
+            loss_reg=log.loss_reg,
+            loss_spd=log.loss_spd,
+            val_rho1=rho1,
+            val_rho5=rho5,
+            label_seconds=labels.seconds,
+            train_seconds=log.seconds,
+        )
+        self.records.append(record)
+        self._write_records()
+        self._log_tensorboard(record)
+        self._select_best()
+        return record
+
+    def validate(self, model: ResUNetBN2C) -> tuple[float, float]:
+        """Mean top-1 / top-5 feature-match recall on the validation pairs (their poses are the only GT used)."""
+        if not self.val_pairs:
+            return float("nan"), float("nan")
+        rho1, rho5 = [], []
+        for pair in self.val_pairs:
+            src = describe(model, self.archive.load(pair.sequence, pair.source).points, self.device)
+            tgt = describe(model, self.archive.load(pair.sequence, pair.target).points, self.device)
+            assert pair.T_target_source is not None
+            rho = feature_match_recall(
+                src.points, tgt.points, src.features, tgt.features, pair.T_target_source, max_points=VAL_POINTS
+            )
+            rho1.append(rho[1])
+            rho5.append(rho[5])
+        return float(np.mean(rho1)), float(np.mean(rho5))
+
+    def best_checkpoint(self) -> Path:
+        return self.out / "checkpoints" / "best.pt"
+
+    def _select_best(self) -> None:
+        """best.pt = the student epoch with the highest validation rho_5 (ties: the later epoch)."""
+        scored = [r for r in self.records if not math.isnan(r.val_rho5)]
+        if not scored:
+            return
+        best = max(scored, key=lambda r: (r.val_rho5, r.epoch))
+        source = self.out / "checkpoints" / f"student-e{best.epoch:03d}.pt"
+        with atomic_path(self.best_checkpoint()) as tmp:
+            tmp.write_bytes(source.read_bytes())
+
+    def _write_records(self) -> None:
+        rows = [asdict(r) for r in self.records]
+        with atomic_path(self.out / EPOCHS_CSV) as tmp, tmp.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        with atomic_path(self.out / LOOP_STATE) as tmp:
+            tmp.write_text(json.dumps({"records": rows, "written_at": time.time()}, indent=1))
+
+    def _log_tensorboard(self, record: EpochRecord) -> None:
+        from tensorboardX import SummaryWriter
+
+        with SummaryWriter(str(self.out / "tensorboard")) as writer:
+            for name, value in asdict(record).items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool) and name != "epoch":
+                    writer.add_scalar(name, value, record.epoch)
+
+    def _load_records(self) -> list[EpochRecord]:
+        path = self.out / LOOP_STATE
+        if not path.exists():
+            return []
+        return [EpochRecord(**row) for row in json.loads(path.read_text())["records"]]

@@ -1,0 +1,254 @@
+"""Training the student on one label-store epoch: hardest-contrastive L_reg on the pseudo-labels + SPD.
+
+The student and SPD's decoder f_theta share one SGD optimiser. Progress inside an epoch is checkpointed as
+``{unit: rows consumed}`` (see ``dataset``), so a killed trainer resumes the epoch where it stopped.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch.utils.data import DataLoader
+
+from pipeline.archives.base import Archive
+from pipeline.atomic import atomic_path
+from pipeline.fcgf import SMALL_FCGF, FCGFConfig, HardestContrastiveConfig, ResUNetBN2C, hardest_contrastive_loss
+from pipeline.geometry import transform_points
+from pipeline.segmentation.base import Segmenter
+from pipeline.sparse import SparseTensor, voxelize
+from pipeline.student.dataset import LabeledScanPair, LabelStoreDataset, Unit, collate_pairs
+from pipeline.student.spd import SpdConfig, SpdDecoder, spd_loss
+from pipeline.supervised import AugmentConfig, augment_pair
+
+STATE_FILE = "student_state.pt"
+
+
+class StudentConfig(BaseModel):
+    """The student's recipe. Defaults: the paper's SGD (momentum 0.9, wd 1e-4), FCGF's loss, EYOC's augmentation."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    fcgf: FCGFConfig = SMALL_FCGF
+    loss: HardestContrastiveConfig = HardestContrastiveConfig()
+    spd: SpdConfig = SpdConfig()
+    augment: AugmentConfig = AugmentConfig()
+    batch_size: int = Field(2, ge=1, description="pairs per optimiser step")
+    lr: float = Field(0.1, gt=0)
+    momentum: float = Field(0.9, ge=0, lt=1)
+    weight_decay: float = Field(1e-4, ge=0)
+    lr_decay: float = Field(0.99, gt=0, le=1, description="exponential LR decay per epoch")
+    checkpoint_every: int = Field(20, ge=1, description="optimiser steps between mid-epoch checkpoints")
+    loader_workers: int = Field(0, ge=0, description="DataLoader worker processes reading and joining scans")
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class StudentEpochLog:
+    epoch: int
+    pairs: int  # pairs trained on (rows with labels)
+    skipped: int  # rows without labels (failed or empty)
+    steps: int
+    loss_reg: float
+    loss_spd: float  # NaN when SPD was off
+    seconds: float
+
+
+@dataclass(frozen=True)
+class _Item:
+    coords_src: torch.Tensor
+    coords_tgt: torch.Tensor
+    points_src_in_tgt: torch.Tensor  # (M, 3) source voxels under the labeler's (augmented) pose
+    points_tgt: torch.Tensor
+    pairs: torch.Tensor  # (P, 2) label correspondences at voxel level
+    spd_src: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # voxel rows, F_sem, weights
+    spd_tgt: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    radius: float  # positive radius after the augmentation's scale
+
+
+class StudentTrainer:
+    """Owns the student, f_theta and the optimiser; one ``train_epoch`` per label-store epoch."""
+
+    def __init__(
+        self,
+        archive: Archive,
+        out_dir: str | Path,
+        config: StudentConfig,
+        semantic_dim: int | None,
+        device: str = "cpu",
+    ) -> None:
+        self.archive, self.out_dir, self.config = archive, Path(out_dir), config
+        self.device = torch.device(device)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(config.seed)
+        self.student = ResUNetBN2C(config.fcgf).to(self.device)
+        self.decoder = SpdDecoder(config.fcgf.out_channels, semantic_dim or 1, config.spd).to(self.device)
+        params = [*self.student.parameters(), *self.decoder.parameters()]
+        self.optimizer = torch.optim.SGD(
+            params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+        )
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=config.lr_decay)
+        self.state_path = self.out_dir / STATE_FILE
+        self.epoch_done = -1  # last finished epoch
+        self.consumed: dict[Unit, int] = {}  # progress inside the running epoch
+        self.running_epoch: int | None = None
+        if self.state_path.exists():
+            self._load()
+
+    # --- state ---------------------------------------------------------------------------------------------
+    def _save(self) -> None:
+        payload = {
+            "student": self.student.state_dict(),
+            "decoder": self.decoder.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "epoch_done": self.epoch_done,
+            "running_epoch": -1 if self.running_epoch is None else self.running_epoch,
+            "consumed": [[file, group, rows] for (file, group), rows in sorted(self.consumed.items())],
+        }
+        with atomic_path(self.state_path) as tmp:
+            torch.save(payload, tmp)
+
+    def _load(self) -> None:
+        payload = torch.load(self.state_path, map_location=self.device, weights_only=True)
+        self.student.load_state_dict(payload["student"])
+        self.decoder.load_state_dict(payload["decoder"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.scheduler.load_state_dict(payload["scheduler"])
+        self.epoch_done = int(payload["epoch_done"])
+        running = int(payload["running_epoch"])
+        self.running_epoch = None if running < 0 else running
+        self.consumed = {(str(f), int(g)): int(r) for f, g, r in payload["consumed"]}
+
+    # --- training ------------------------------------------------------------------------------------------
+    def train_epoch(
+        self,
+        epoch: int,
+        units: Sequence[Unit],
+        read_unit: Callable[[Unit], Any],
+        segmenter: Segmenter | None,
+        use_spd: bool,
+        stop_after_steps: int | None = None,
+    ) -> StudentEpochLog | None:
+        """Train on one store epoch (resuming it if it was interrupted); None when stopped early on request."""
+        cfg, start = self.config, time.perf_counter()
+        if epoch <= self.epoch_done:
+            raise ValueError(f"epoch {epoch} was already trained (last finished: {self.epoch_done})")
+        if self.running_epoch != epoch:
+            self.running_epoch, self.consumed = epoch, {}
+        use_spd = use_spd and cfg.spd.enabled and segmenter is not None
+        dataset = LabelStoreDataset(units, read_unit, self.archive, epoch, cfg.seed, consumed=self.consumed)
+        loader = DataLoader(
+            dataset, batch_size=cfg.batch_size, collate_fn=collate_pairs, num_workers=cfg.loader_workers
+        )
+        rng = np.random.default_rng([cfg.seed, epoch, sum(self.consumed.values())])
+        generator = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
+        self.student.train()
+        self.decoder.train()
+        pairs = skipped = steps = 0
+        reg_total = spd_total = 0.0
+        for batch in loader:
+            items = [self._item(p, rng, segmenter if use_spd else None) for p in batch if p.source is not None]
+            skipped += len(batch) - len(items)
+            if items:
+                reg, spd = self._step(items, generator, use_spd)
+                reg_total, spd_total, pairs, steps = reg_total + reg, spd_total + spd, pairs + len(items), steps + 1
+            for p in batch:
+                self.consumed[p.unit] = max(self.consumed.get(p.unit, 0), p.row + 1)
+            if steps and steps % cfg.checkpoint_every == 0:
+                self._save()
+            if stop_after_steps is not None and steps >= stop_after_steps:
+                self._save()
+                return None
+        self.scheduler.step()
+        self.epoch_done, self.running_epoch, self.consumed = epoch, None, {}
+        self._save()
+        n = max(steps, 1)
+        return StudentEpochLog(
+            epoch, pairs, skipped, steps, reg_total / n, spd_total / n if use_spd else float("nan"),
+            time.perf_counter() - start,
+        )  # fmt: skip
+
+    def _item(self, pair: LabeledScanPair, rng: np.random.Generator, segmenter: Segmenter | None) -> _Item:
+        assert pair.source is not None and pair.target is not None
+        cfg = self.config
+        src, tgt, T, scale = augment_pair(
+            pair.source.points, pair.target.points, pair.T_target_source, cfg.augment, rng
+        )
+        vox_src, vox_tgt = voxelize(src, cfg.fcgf.voxel_size), voxelize(tgt, cfg.fcgf.voxel_size)
+        src_rows = vox_src.point_to_voxel.numpy()[pair.source_index]
+        tgt_rows = vox_tgt.point_to_voxel.numpy()[pair.target_index]
+        pairs = np.unique(np.stack([src_rows, tgt_rows], axis=1), axis=0)
+        rep_src = transform_points(T, src[vox_src.voxel_to_point.numpy()])
+        rep_tgt = tgt[vox_tgt.voxel_to_point.numpy()]
+        empty = (torch.zeros(0, dtype=torch.int64), torch.zeros(0, 1), torch.zeros(0))
+        spd_src = spd_tgt = empty
+        if segmenter is not None and len(pair.spd_source_index):
+            spd_src = _spd_targets(segmenter(pair.source).embeddings, pair.spd_source_index, vox_src.point_to_voxel,
+                                   pair.spd_weights)  # fmt: skip
+            spd_tgt = _spd_targets(segmenter(pair.target).embeddings, pair.spd_target_index, vox_tgt.point_to_voxel,
+                                   pair.spd_weights)  # fmt: skip
+        return _Item(
+            vox_src.coords,
+            vox_tgt.coords,
+            torch.from_numpy(rep_src.astype(np.float32)),
+            torch.from_numpy(rep_tgt.astype(np.float32)),
+            torch.from_numpy(pairs.astype(np.int64)),
+            spd_src,
+            spd_tgt,
+            cfg.loss.positive_radius_m * scale,
+        )
+
+    def _step(self, items: list[_Item], generator: torch.Generator, use_spd: bool) -> tuple[float, float]:
+        """One optimiser step on a batch of pairs; returns (mean L_reg, mean L_SPD)."""
+        cfg, dev = self.config, self.device
+        reg_terms, spd_terms = [], []
+        for item in items:
+            # both clouds of a pair in one forward pass, as batch items 0 and 1
+            coords_tgt = item.coords_tgt.clone()
+            coords_tgt[:, 0] = 1
+            coords = torch.cat([item.coords_src, coords_tgt]).to(dev)
+            ones = torch.ones(len(coords), cfg.fcgf.in_channels, device=dev)
+            out = self.student(SparseTensor.from_coords(coords, ones))
+            f_src, f_tgt = out.features[: len(item.coords_src)], out.features[len(item.coords_src) :]
+            loss_cfg = cfg.loss.model_copy(update={"positive_radius_m": item.radius})
+            reg = hardest_contrastive_loss(
+                f_src, f_tgt, item.points_src_in_tgt.to(dev), item.points_tgt.to(dev), item.pairs.to(dev),
+                loss_cfg, generator,
+            ).total  # fmt: skip
+            reg_terms.append(reg)
+            if use_spd:
+                offset = len(item.coords_src)
+                spd = sum(
+                    (
+                        spd_loss(self.decoder, out, rows.to(dev) + shift, emb.to(dev), w.to(dev), generator)
+                        for (rows, emb, w), shift in ((item.spd_src, 0), (item.spd_tgt, offset))
+                    ),
+                    start=torch.zeros((), device=dev),
+                )
+                spd_terms.append(spd)
+        loss_reg = torch.stack(reg_terms).mean()
+        loss_spd = torch.stack(spd_terms).mean() if spd_terms else torch.zeros((), device=dev)
+        loss = loss_reg + cfg.spd.weight * loss_spd
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return float(loss_reg.item()), float(loss_spd.item())
+
+
+def _spd_targets(
+    embeddings: np.ndarray, raw_index: np.ndarray, point_to_voxel: torch.Tensor, weights: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(voxel rows, F_sem (S, d_sem), c_i) of SPD targets, one per voxel (the first target in it)."""
+    rows = point_to_voxel.numpy()[raw_index]
+    _, first = np.unique(rows, return_index=True)
+    return (
+        torch.from_numpy(rows[first].astype(np.int64)),
+        torch.from_numpy(embeddings[raw_index[first]].astype(np.float32)),
+        torch.from_numpy(weights[first].astype(np.float32)),
+    )
