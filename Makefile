@@ -20,7 +20,7 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy schemas pipeline service
+	$(BIN)/mypy schemas pipeline service workers
 
 test: lint
 	$(BIN)/python -m pytest -q

@@ -1,0 +1,187 @@
+"""Throughput and overheads of the Ray labeling service, and DuckDB stats queries over a 100k-pair store.
+
+1. A labeling job ("nn" labeler, small random teacher) over evaluation pairs of a synthetic HDL-64E sequence
+   (``runs/synth/kitti`` when it exists, else sequence 08 of 70 frames generated into a temporary folder),
+   run with 1 and then 2 labeler actors on a private local Ray of ``--cpus`` CPUs: pairs/s over the job's wall
+   time (actor start-up included) and over the time inside actors, the 2-vs-1 scaling ratio, and the
+   orchestration overhead per shard: (wall time x actors - time inside actors) / shards.
+2. Store bytes per correspondence of that job's epoch (all file bytes / labels).
+3. A store of ``--rows`` synthetic pairs (``--labels`` labels each, written with the store's own writer in
+   shards of 1000 rows), and the time of DuckDB statistics queries over its ``pairs`` view (median of 3).
+
+    .venv/bin/python benchmarks/bench_workers.py [--pairs 16] [--cpus 2] [--rows 100000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from schemas.jobs import JobSpec, PairSelection, TeacherSpec
+from schemas.label_store import rows_to_table
+from schemas.labels import PairLabels
+from schemas.scan import ScanPair
+from workers.driver import JobReport, execute_job
+from workers.store import LabelStore, open_store, store_bytes_per_correspondence
+
+RUNS_ARCHIVE = Path("runs/synth/kitti")
+QUERIES = {
+    "count by status": "SELECT status, count(*) FROM pairs GROUP BY ALL",
+    "count by status x distance bin": (
+        "SELECT status, floor(distance_m / 10) * 10 AS bin, count(*) FROM pairs GROUP BY ALL ORDER BY ALL"
+    ),
+    "quantiles gt_inlier_ratio, ar_before, ar_after": (
+        "SELECT quantile_cont(gt_inlier_ratio, [0.1, 0.5, 0.9]), quantile_cont(ar_before, [0.1, 0.5, 0.9]), "
+        "quantile_cont(ar_after, [0.1, 0.5, 0.9]) FROM pairs WHERE status = 'ok'"
+    ),
+    "median gt_inlier_ratio by distance bin": (
+        "SELECT floor(distance_m / 10) AS bin, median(gt_inlier_ratio) FROM pairs WHERE epoch = 0 GROUP BY ALL"
+    ),
+}
+
+
+def archive_root(tmp: Path) -> Path:
+    if RUNS_ARCHIVE.is_dir():
+        return RUNS_ARCHIVE
+    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
+
+    synthesize(
+        tmp, SynthConfig(seed=7, layouts=("kitti",), sequences=(SynthSequence(name="08", split="test", frames=70),))
+    )
+    return tmp / "kitti"
+
+
+def labeling_job(root: Path, store: Path, n_pairs: int, workers: int) -> tuple[JobSpec, JobReport]:
+    spec = JobSpec(
+        dataset="kitti",
+        archive_root=str(root),
+        pairs=PairSelection(protocol="eval", split="test", max_pairs=n_pairs),
+        teacher=TeacherSpec(version="t0", small=True),
+        labeler="nn",
+        store=str(store),
+        epoch=workers,  # one epoch per pool size
+        shard_size=2,
+    )
+    report = execute_job(spec, f"bench-{workers}", num_workers=workers)
+    if report.progress.state != "succeeded":
+        raise RuntimeError(f"benchmark job failed: {report.progress.error}")
+    return spec, report
+
+
+def synthetic_store(path: Path, rows: int, labels: int, shard_rows: int = 1000) -> LabelStore:
+    """A store of ``rows`` pairs with random scalar columns and ``labels`` random labels per pair."""
+    store = open_store(str(path), create=True)
+    store.claim_epoch(0, "t-synth", "synthetic", "bench")
+    rng = np.random.default_rng(0)
+    for shard, first in enumerate(range(0, rows, shard_rows)):
+        batch = []
+        for k in range(first, min(rows, first + shard_rows)):
+            pair = ScanPair(f"{k // 5000:02d}", k % 5000, k % 5000 + 1, None, float(rng.uniform(0, 50)))
+            if rng.random() < 0.03:
+                batch.append(_Row(pair, PairLabels.failed("unreadable scan: synthetic")))
+                continue
+            result = PairLabels(
+                status="ok",
+                source_index=rng.integers(0, 100_000, labels).astype(np.int32),
+                target_index=rng.integers(0, 100_000, labels).astype(np.int32),
+                weights=rng.random(labels).astype(np.float32),
+                T_target_source=np.eye(4),
+                ar_before=float(rng.uniform(1, 20)),
+                ar_after=float(rng.uniform(1, 10)),
+                timings=(("select", 0.1),),
+            )
+            batch.append(_Row(pair, result))
+        ratios = [float(rng.random()) if r.labels.status == "ok" else None for r in batch]
+        store.write_shard(rows_to_table(batch, "t-synth", 0, ratios), 0, "t-synth", shard, 0, "bench")
+    store.write_manifest(0, shards_planned=-(-rows // shard_rows))
+    return store
+
+
+class _Row:
+    def __init__(self, pair: ScanPair, labels: PairLabels) -> None:
+        self.pair, self.labels, self.source_hash, self.target_hash = pair, labels, "0" * 32, "0" * 32
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=int, default=16)
+    parser.add_argument("--cpus", type=int, default=2)
+    parser.add_argument("--rows", type=int, default=100_000)
+    parser.add_argument("--labels", type=int, default=16, help="labels per synthetic pair")
+    args = parser.parse_args()
+
+    from workers.cluster import connect, shutdown
+
+    table: list[tuple[str, str]] = [
+        ("load average (1 min) at start", f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    ]
+    with tempfile.TemporaryDirectory() as tmp_dir:
+        tmp = Path(tmp_dir)
+        root = archive_root(tmp / "archive")
+        connect("local", num_cpus=args.cpus, object_store_memory=300 * 1024 * 1024)
+        try:
+            reports = {}
+            for workers in (1, 2):
+                _, reports[workers] = labeling_job(root, tmp / "store", args.pairs, workers)
+            store = open_store(str(tmp / "store"))
+        finally:
+            shutdown()
+        rates = {}
+        for workers, report in reports.items():
+            shards = sum(report.attempts.values())
+            rates[workers] = args.pairs / report.wall_seconds
+            inside = args.pairs / report.actor_seconds * workers
+            overhead = (report.wall_seconds * workers - report.actor_seconds) / shards
+            table += [
+                (f"{workers} worker(s): pairs/s over job wall time", f"{rates[workers]:.3f}"),
+                (f"{workers} worker(s): pairs/s inside actors (x workers)", f"{inside:.3f}"),
+                (
+                    f"{workers} worker(s): job wall time / time inside actors, s",
+                    f"{report.wall_seconds:.1f} / {report.actor_seconds:.1f}",
+                ),
+                (f"{workers} worker(s): orchestration overhead per shard, s", f"{overhead:.2f}"),
+            ]
+        table.append(("scaling 2 vs 1 worker (wall-time pairs/s)", f"{rates[2] / rates[1]:.2f}x"))
+        for epoch in (1, 2):
+            bpc = store_bytes_per_correspondence(store, epoch)
+            table.append((f"store bytes per correspondence (epoch {epoch}, 5000 labels/pair)", f"{bpc:.2f}"))
+
+        start = time.perf_counter()
+        big = synthetic_store(tmp / "big", args.rows, args.labels)
+        write_s = time.perf_counter() - start
+        manifest = big.epoch(0).manifest
+        table.append((f"synthetic store: {args.rows} pairs written, s", f"{write_s:.1f}"))
+        table.append(("synthetic store: MB on disk", f"{manifest.bytes / 1e6:.1f}"))
+        con = big.connect()
+        [(count,)] = con.execute("SELECT count(*) FROM pairs").fetchall()
+        assert count == args.rows, count
+        for name, sql in QUERIES.items():
+            times = []
+            for _ in range(3):
+                start = time.perf_counter()
+                con.execute(sql).fetchall()
+                times.append(time.perf_counter() - start)
+            table.append((f"DuckDB {name}, ms", f"{1000 * statistics.median(times):.1f}"))
+        start = time.perf_counter()
+        con2 = big.connect()
+        con2.execute(QUERIES["count by status"]).fetchall()
+        table.append(
+            ("DuckDB connect (100 manifest files) + first query, ms", f"{1000 * (time.perf_counter() - start):.1f}")
+        )
+
+    table.append(("load average (1 min) at end", f"{os.getloadavg()[0]:.1f}"))
+    width = max(len(k) for k, _ in table)
+    print(f"{'measure':<{width}}  value")
+    print(f"{'-' * width}  -----")
+    for key, value in table:
+        print(f"{key:<{width}}  {value}")
+
+
+if __name__ == "__main__":
+    main()

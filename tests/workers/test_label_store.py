@@ -1,0 +1,226 @@
+"""The label store without Ray: schema round trip, versions, the commit protocol, manifests, DuckDB."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.labeler.runner import LabeledPair
+from schemas.label_store import (
+    LABEL_STORE_SCHEMA,
+    LABEL_STORE_VERSION,
+    MANIFEST_FILE,
+    ROW_GROUP_SIZE,
+    STORE_METADATA_FILE,
+    StoreVersionError,
+    rows_to_table,
+    table_to_pair_labels,
+)
+from schemas.labels import PairLabels
+from schemas.scan import ScanPair
+from workers.commit import LocalCommitLog
+from workers.store import (
+    LabelStore,
+    StoreConflictError,
+    StoreError,
+    StoreNotFoundError,
+    open_store,
+    store_bytes_per_correspondence,
+)
+
+
+def labeled_pair(rng: np.random.Generator, source: int, n: int = 50, failed: bool = False) -> LabeledPair:
+    pair = ScanPair("08", source, source + 3, np.eye(4), 4.5)
+    if failed:
+        return LabeledPair(pair, "", "", PairLabels.failed("unreadable scan: truncated"))
+    T = np.eye(4)
+    T[:3, 3] = rng.normal(size=3)
+    labels = PairLabels(
+        status="ok",
+        source_index=rng.integers(0, 10_000, n).astype(np.int32),
+        target_index=rng.integers(0, 10_000, n).astype(np.int32),
+        weights=rng.random(n).astype(np.float32),
+        T_target_source=T,
+        pose_score=0.7,
+        spd_source_index=np.arange(5, dtype=np.int32),
+        spd_target_index=np.arange(5, dtype=np.int32) + 1,
+        spd_weights=np.full(5, 0.5, np.float32),
+        n_proposals=n * 2,
+        ar_before=3.0,
+        ar_after=2.5,
+        satr_iterations=4,
+        timings=(("describe", 0.25), ("select", 0.125)),
+    )
+    return LabeledPair(pair, f"hs{source}", f"ht{source}", labels)
+
+
+def shard_table(first: int, n_pairs: int = 3, epoch: int = 0, teacher: str = "t0") -> pa.Table:
+    rng = np.random.default_rng(first)
+    pairs = [labeled_pair(rng, first + i, failed=(i == n_pairs - 1)) for i in range(n_pairs)]
+    return rows_to_table(pairs, teacher, epoch, [0.5] * (n_pairs - 1) + [None])
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> LabelStore:
+    s = open_store(str(tmp_path / "store"), create=True)
+    s.claim_epoch(0, "t0", "plan-a", "job-1")
+    return s
+
+
+def test_schema_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    pairs = [labeled_pair(rng, 0), labeled_pair(rng, 10, n=0), labeled_pair(rng, 20, failed=True)]
+    table = rows_to_table(pairs, "t0", 2, [0.75, None, None])
+    assert table.schema.equals(LABEL_STORE_SCHEMA, check_metadata=True)
+    assert table.column("T_target_source").type == pa.list_(pa.float64())  # not a fixed-size list
+    assert table.column("interval").to_pylist() == [3, 3, 3]
+    assert table.column("gt_inlier_ratio").to_pylist() == [0.75, None, None]
+    assert table.column("seconds_segment").to_pylist() == [None, None, None]
+    back = table_to_pair_labels(table)
+    for original, restored in zip(pairs, back, strict=True):
+        a, b = original.labels, restored
+        assert (a.status, a.error, a.n_proposals, a.satr_iterations) == (
+            b.status,
+            b.error,
+            b.n_proposals,
+            b.satr_iterations,
+        )
+        for name in ("source_index", "target_index", "weights", "spd_source_index", "spd_target_index", "spd_weights"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+            assert getattr(a, name).dtype == getattr(b, name).dtype
+        np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+        assert (
+            np.isnan(a.pose_score) and np.isnan(b.pose_score) if a.status == "failed" else a.pose_score == b.pose_score
+        )
+        assert dict(a.timings) == dict(b.timings)
+
+
+def test_parquet_files_have_small_zstd_row_groups(store: LabelStore) -> None:
+    table = pa.concat_tables([shard_table(i * 3) for i in range(50)])  # 150 rows -> 3 row groups of <= 64
+    outcome = store.write_shard(table, 0, "t0", 0, 0, "job-1")
+    meta = pq.ParquetFile(store.path(outcome.record.file)).metadata
+    assert meta.num_row_groups == outcome.record.row_groups == 3
+    assert max(meta.row_group(i).num_rows for i in range(3)) == ROW_GROUP_SIZE
+    assert meta.row_group(0).column(0).compression == "ZSTD"
+
+
+def test_unknown_versions_are_refused(tmp_path: Path, store: LabelStore) -> None:
+    store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
+    store.write_manifest(0, shards_planned=1)
+    manifest_path = Path(store.path(MANIFEST_FILE.format(epoch=0)))
+    manifest = json.loads(manifest_path.read_text())
+    manifest_path.write_text(json.dumps(manifest | {"schema_version": LABEL_STORE_VERSION + 1}))
+    with pytest.raises(StoreVersionError, match="schema version 2"):
+        store.epoch(0)
+    metadata_path = Path(store.path(STORE_METADATA_FILE))
+    metadata_path.write_text(json.dumps(json.loads(metadata_path.read_text()) | {"schema_version": 99}))
+    with pytest.raises(StoreVersionError, match="99"):
+        open_store(store.uri)
+    with pytest.raises(StoreVersionError, match=r"no caesar\.label_store_version"):
+        table_to_pair_labels(shard_table(0).replace_schema_metadata({}))
+    with pytest.raises(StoreNotFoundError, match="not a label store"):
+        open_store(str(tmp_path / "elsewhere"))
+
+
+def test_two_writers_of_a_shard_give_one_record_and_one_listed_file(store: LabelStore) -> None:
+    first = store.write_shard(shard_table(0), 0, "t0", 4, 0, "job-1")
+    retry = store.write_shard(shard_table(0), 0, "t0", 4, 1, "job-1")  # finds the record: a no-op
+    assert first.won and not retry.won and retry.record == first.record
+    # A writer that raced past the record check and lost the create: its file is removed.
+    racing = LabelStore(store.uri, store.fs, store.root, store.commit_log)
+    racing.commit_record = lambda epoch, shard: None  # type: ignore[method-assign]
+    lost = racing.write_shard(shard_table(0), 0, "t0", 4, 2, "job-1")
+    assert not lost.won and lost.record.file == first.record.file
+    assert list(store.commit_records(0)) == [4]
+    shard_dir = Path(store.path(first.record.file)).parent
+    assert sorted(p.name for p in shard_dir.iterdir()) == ["part-00004-0.parquet"]
+    manifest = store.write_manifest(0, shards_planned=5)
+    assert [f.path for f in manifest.files] == [first.record.file]
+
+
+def test_create_if_absent_is_first_writer_wins(tmp_path: Path) -> None:
+    log = LocalCommitLog(tmp_path)
+    assert log.create("a/b.json", b"first")
+    assert not log.create("a/b.json", b"second")
+    assert log.read("a/b.json") == b"first"
+    assert log.list("a") == ["a/b.json"]  # no temporaries left
+    with pytest.raises(ValueError, match="relative"):
+        log.create("../x", b"")
+
+
+def test_failure_between_temp_write_and_move_leaves_nothing_listed(store: LabelStore) -> None:
+    def crash(tmp: str, final: str) -> None:
+        raise OSError("disk vanished")
+
+    store._publish = crash  # type: ignore[method-assign]
+    with pytest.raises(OSError, match="disk vanished"):
+        store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
+    assert store.commit_records(0) == {}
+    data_dir = Path(store.path("teacher=t0/epoch=0"))
+    assert [p for p in data_dir.rglob("*") if p.is_file()] == []  # the temporary was removed too
+
+
+def test_manifest_lists_only_committed_files(store: LabelStore) -> None:
+    committed = store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1").record
+    stray = Path(store.path("teacher=t0/epoch=0/shard=00001/part-00001-0.parquet"))  # crashed before its commit
+    stray.parent.mkdir(parents=True)
+    pq.write_table(shard_table(3), stray)
+    manifest = store.write_manifest(0, shards_planned=2, failed_shards={1: "gave up after 3 attempts"})
+    assert [f.path for f in manifest.files] == [committed.file]
+    assert not manifest.complete and manifest.failed_shards == {1: "gave up after 3 attempts"}
+    epoch = store.epoch(0)
+    assert epoch.dataset().count_rows() == 3
+    assert epoch.units() == [(committed.file, 0)]
+    assert epoch.read_unit(epoch.units()[0]).num_rows == 3
+    con = store.connect()
+    assert con.execute("SELECT count(*) FROM pairs WHERE epoch = 0 AND status = 'ok'").fetchone() == (2,)
+    assert con.execute("SELECT count(*), min(complete) FROM epochs").fetchone() == (1, False)
+    assert store.collect_garbage(0) == ["teacher=t0/epoch=0/shard=00001/part-00001-0.parquet"]
+
+
+def test_readers_see_nothing_of_an_epoch_without_manifest(store: LabelStore) -> None:
+    store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
+    assert store.epochs() == []
+    with pytest.raises(StoreError, match="no manifest"):
+        store.epoch(0)
+    assert store.connect().execute("SELECT count(*) FROM pairs").fetchone() == (0,)
+    store.write_manifest(0, shards_planned=1)
+    assert store.epochs() == [0]
+    assert store.connect().execute("SELECT count(*) FROM pairs").fetchone() == (3,)
+
+
+def test_an_epoch_keeps_its_teacher_and_plan(store: LabelStore) -> None:
+    assert store.claim_epoch(0, "t0", "plan-a", "job-2").job_id == "job-1"  # the same job, rerun: joins
+    with pytest.raises(StoreConflictError, match=r"teacher 't0'.*teacher is 't1'"):
+        store.claim_epoch(0, "t1", "plan-a", "job-3")
+    with pytest.raises(StoreConflictError, match="other pairs"):
+        store.claim_epoch(0, "t0", "plan-b", "job-4")
+    store.claim_epoch(1, "t1", "plan-b", "job-5")  # another epoch is free
+
+
+def test_store_bytes_per_correspondence(store: LabelStore) -> None:
+    for shard in range(3):
+        store.write_shard(shard_table(shard * 3), 0, "t0", shard, 0, "job-1")
+    manifest = store.write_manifest(0, shards_planned=3)
+    assert manifest.n_labels == 3 * 2 * 50
+    per_label = store_bytes_per_correspondence(store, 0)
+    assert per_label == pytest.approx(manifest.bytes / manifest.n_labels)
+    assert 0 < per_label < 200  # tiny shards: the footer dominates
+
+
+def test_duckdb_view_spans_committed_epochs(store: LabelStore, tmp_path: Path) -> None:
+    store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
+    store.write_manifest(0, shards_planned=1)
+    store.claim_epoch(1, "t1", "plan-b", "job-2")
+    store.write_shard(shard_table(0, n_pairs=4, epoch=1, teacher="t1"), 1, "t1", 0, 0, "job-2")
+    store.write_manifest(1, shards_planned=1)
+    con = store.connect(str(tmp_path / "stats.duckdb"))
+    rows = con.execute("SELECT epoch, teacher_version, count(*) FROM pairs GROUP BY ALL ORDER BY 1").fetchall()
+    assert rows == [(0, "t0", 3), (1, "t1", 4)]
+    failed = con.execute("SELECT error FROM pairs WHERE status = 'failed' AND epoch = 1").fetchall()
+    assert failed == [("unreadable scan: truncated",)]

@@ -1,0 +1,475 @@
+"""The job driver: plan shards, run them on a fixed pool of labeler actors, retry, commit, publish the epoch.
+
+``run_job(spec, job_id)`` runs on an already-connected Ray (``workers.cluster.connect``) and returns the final
+``JobProgress``. In order:
+
+1. plan: open the archive, select the pairs, cut them into shards with stable ids (``workers.shards``);
+2. claim the store epoch for this teacher and plan (a second job with another teacher is refused);
+3. resume: shards with a commit record are done (from any earlier run of the job) and are not relabeled;
+4. label: a fixed pool of actors, at most ``IN_FLIGHT_PER_ACTOR`` shards queued per actor (backpressure);
+   a lost actor / node / worker is replaced and its shards retried with exponential backoff, up to
+   ``spec.max_retries`` times each; a per-pair failure is already a failed row and needs nothing here;
+5. publish: when every shard is committed or failed, write the epoch manifest (and drop unlisted files).
+
+Cancellation (``should_cancel()`` turning true) stops new shards, lets running ones finish, and publishes
+nothing. Run it as a process too: ``python -m workers.driver --spec job.json --job-id J --address auto``
+(the entrypoint for Ray Jobs; SIGTERM cancels).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import time
+import uuid
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pipeline.labeler.base import labeler_config
+from schemas.jobs import JobProgress, JobSpec, JobState, ShardCounts
+from schemas.label_store import CommitRecord
+from workers.actors import ShardResult, ShardTask, labeler_actor_class
+from workers.shards import JobPlan, plan_job
+from workers.store import LabelStore, open_store
+
+log = logging.getLogger(__name__)
+
+IN_FLIGHT_PER_ACTOR = 2  # shards queued on one actor: one running, one ready to start
+BACKOFF_BASE_S = 0.5  # first retry of a shard after this long, then doubling
+BACKOFF_MAX_S = 30.0
+ACTOR_START_TIMEOUT_S = 600.0  # no actor ready for this long (nothing schedulable) fails the job
+POLL_S = 0.5  # how often the driver checks cancellation while waiting
+MAX_ERROR_CHARS = 2000
+
+
+@dataclass
+class JobReport:
+    """The final progress plus what the driver saw (tests and benchmarks read it)."""
+
+    progress: JobProgress
+    workers: int = 0
+    in_flight_bound: int = 0
+    max_in_flight: int = 0
+    resumed_shards: int = 0  # committed before this run started
+    attempts: dict[int, int] = field(default_factory=dict)  # labeling calls sent this run, per shard
+    replaced_actors: int = 0
+    actor_seconds: float = 0.0  # time inside actors over the shards of this run
+    wall_seconds: float = 0.0
+    actor_names: list[str] = field(default_factory=list)
+
+
+def run_job(
+    spec: JobSpec,
+    job_id: str,
+    on_progress: Callable[[JobProgress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    num_workers: int | None = None,
+) -> JobProgress:
+    """Run a labeling job to the end (succeeded / failed / cancelled) and return its final progress."""
+    return execute_job(spec, job_id, on_progress, should_cancel, num_workers).progress
+
+
+def execute_job(
+    spec: JobSpec,
+    job_id: str,
+    on_progress: Callable[[JobProgress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    num_workers: int | None = None,
+) -> JobReport:
+    """``run_job`` with the driver's report (pool size, in-flight maximum, attempts, time inside actors)."""
+    import ray
+
+    if not ray.is_initialized():
+        raise RuntimeError("Ray is not connected: call workers.cluster.connect(...) before running a job")
+    run = _JobRun(spec, job_id, on_progress, should_cancel or (lambda: False), num_workers)
+    try:
+        return run.execute()
+    finally:
+        run.stop_actors()
+
+
+# ---- internals ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Slot:
+    """One place in the actor pool; a replaced actor keeps the slot with the next generation."""
+
+    index: int
+    generation: int
+    name: str
+    handle: Any
+    ready_ref: Any  # ObjectRef of handle.ready(), None once ready
+    inflight: set[int] = field(default_factory=set)  # shard ids queued on this actor
+
+    @property
+    def ready(self) -> bool:
+        return self.ready_ref is None
+
+
+@dataclass(frozen=True)
+class _Call:
+    shard: int
+    attempt: int
+    slot: int
+    generation: int
+
+
+class _FatalJobError(Exception):
+    """The job cannot go on (actors cannot start or keep dying); its actors are stopped, nothing is published."""
+
+
+class _JobRun:
+    def __init__(
+        self,
+        spec: JobSpec,
+        job_id: str,
+        on_progress: Callable[[JobProgress], None] | None,
+        should_cancel: Callable[[], bool],
+        num_workers: int | None,
+    ) -> None:
+        self.spec, self.job_id, self.on_progress, self.should_cancel = spec, job_id, on_progress, should_cancel
+        self.num_workers_requested = num_workers
+        self.run_token = uuid.uuid4().hex[:8]
+        self.slots: list[_Slot] = []
+        self.calls: dict[Any, _Call] = {}  # ObjectRef -> call
+        self.committed: dict[int, CommitRecord] = {}
+        self.failed: dict[int, str] = {}
+        self.retries: dict[int, int] = {}
+        self.next_attempt: dict[int, int] = {}
+        self.queue: deque[int] = deque()
+        self.waiting: dict[int, float] = {}  # shard -> monotonic time its retry may start
+        self.report = JobReport(JobProgress(state="running"))
+        self.pairs_this_run = 0
+        self.first_dispatch: float | None = None
+        self.cancelling = False
+        self.plan: JobPlan | None = None
+
+    # the job, top to bottom
+
+    def execute(self) -> JobReport:
+        start = time.monotonic()
+        try:
+            store, plan = self.prepare()
+            if self.queue:
+                self.start_actors()
+                self.label(store, plan)
+            self.finish(store, plan)
+        except Exception as error:  # a job-level failure: planning, the store, actors that cannot start
+            if isinstance(error, _FatalJobError):
+                log.error("job %s failed: %s", self.job_id, error)
+            else:
+                log.exception("job %s failed", self.job_id)
+            self.report.progress = self.progress(state="failed", error=_short(f"{type(error).__name__}: {error}"))
+            self.emit()
+        self.report.wall_seconds = time.monotonic() - start
+        return self.report
+
+    def prepare(self) -> tuple[LabelStore, JobPlan]:
+        """Plan the shards, claim the epoch, and find what earlier runs of the job committed."""
+        spec = self.spec
+        labeler_config(spec.labeler, spec.labeler_options)  # bad options fail here, before any actor starts
+        self.plan = plan = plan_job(spec)
+        store = open_store(spec.store, create=True)
+        store.claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, self.job_id)
+        self.committed = {s: r for s, r in store.commit_records(spec.epoch).items() if s < len(plan.shards)}
+        self.report.resumed_shards = len(self.committed)
+        for shard, attempts in store.attempts(spec.epoch).items():
+            self.next_attempt[shard] = max(attempts) + 1
+        self.queue.extend(s.shard_id for s in plan.shards if s.shard_id not in self.committed)
+        self.emit()
+        return store, plan
+
+    def label(self, store: LabelStore, plan: JobPlan) -> None:
+        """Dispatch shards to ready actors, collect results, retry failures, until nothing is left."""
+        import ray
+
+        last_ready = time.monotonic()
+        while True:
+            if not self.cancelling and self.should_cancel():
+                self.cancelling = True
+                self.emit()
+            if not self.cancelling:
+                self.dispatch(plan)
+            if not self.calls and (self.cancelling or not (self.queue or self.waiting)):
+                return
+            if any(slot.ready for slot in self.slots):
+                last_ready = time.monotonic()
+            elif time.monotonic() - last_ready > ACTOR_START_TIMEOUT_S:
+                raise _FatalJobError(
+                    f"no labeler actor could start within {ACTOR_START_TIMEOUT_S:.0f} s; the cluster has "
+                    f"{ray.cluster_resources()} and each actor needs {self.actor_resources()}"
+                )
+            refs = list(self.calls) + [slot.ready_ref for slot in self.slots if not slot.ready]
+            if not refs:
+                time.sleep(min(POLL_S, max(0.0, min(self.waiting.values(), default=0.0) - time.monotonic())))
+                continue
+            done, _ = ray.wait(refs, num_returns=1, timeout=self.wait_timeout())
+            for ref in done:
+                if ref in self.calls:
+                    self.collect(ref)
+                else:
+                    self.actor_started(ref)
+
+    def finish(self, store: LabelStore, plan: JobPlan) -> None:
+        """Publish the epoch (unless cancelled) and set the final state."""
+        if self.cancelling:
+            self.report.progress = self.progress(state="cancelled")
+            self.emit()
+            return
+        self.stop_actors()
+        manifest = store.write_manifest(
+            self.spec.epoch, len(plan.shards), self.failed, self.spec.model_dump(mode="json")
+        )
+        if manifest.complete:
+            store.collect_garbage(self.spec.epoch)
+        if self.failed:
+            listed = "; ".join(f"shard {s}: {reason}" for s, reason in sorted(self.failed.items()))
+            error = f"{len(self.failed)} of {len(plan.shards)} shards failed ({sorted(self.failed)}): {listed}"
+            self.report.progress = self.progress(state="failed", error=_short(error))
+        else:
+            self.report.progress = self.progress(state="succeeded")
+        self.emit()
+
+    # the actor pool
+
+    def actor_resources(self) -> dict[str, int]:
+        return {"GPU": 1, "CPU": 1} if self.spec.device.startswith("cuda") else {"CPU": 1}
+
+    def start_actors(self) -> None:
+        import ray
+
+        n = self.num_workers_requested
+        if n is None:
+            resources = ray.cluster_resources()
+            key = "GPU" if self.spec.device.startswith("cuda") else "CPU"
+            n = int(resources.get(key, 0))
+            if n < 1:
+                raise _FatalJobError(f"the cluster has no {key} for labeler actors: {resources}")
+        n = max(1, min(n, len(self.queue)))
+        self.report.workers = n
+        self.report.in_flight_bound = n * IN_FLIGHT_PER_ACTOR
+        self.slots = [self.new_slot(i, 0) for i in range(n)]
+
+    def new_slot(self, index: int, generation: int) -> _Slot:
+        name = f"caesar-labeler-{self.job_id}-{self.run_token}-{index}-{generation}"
+        handle = labeler_actor_class(self.spec, name=name).remote(self.spec)
+        self.report.actor_names.append(name)
+        return _Slot(index, generation, name, handle, handle.ready.remote())
+
+    def replace(self, index: int, generation: int, reason: str) -> None:
+        """Swap a dead actor for a new one (once per death); its queued shards fail and are retried."""
+        import ray
+
+        slot = self.slots[index]
+        if slot.generation != generation:
+            return  # replaced already
+        self.report.replaced_actors += 1
+        limit = len(self.slots) * (self.spec.max_retries + 1) + len(self.slots)
+        if self.report.replaced_actors > limit:
+            raise _FatalJobError(f"labeler actors keep dying ({self.report.replaced_actors} replaced): {reason}")
+        log.warning("job %s: replacing labeler actor %s: %s", self.job_id, slot.name, _short(reason, 300))
+        try:
+            ray.kill(slot.handle, no_restart=True)
+        except Exception:  # already gone with its node
+            pass
+        self.slots[index] = self.new_slot(index, generation + 1)
+
+    def actor_started(self, ref: Any) -> None:
+        import ray
+        from ray.exceptions import RayActorError
+
+        slot = next((s for s in self.slots if s.ready_ref is not None and s.ready_ref == ref), None)
+        if slot is None:  # its slot was replaced meanwhile
+            return
+        try:
+            ray.get(ref)
+            slot.ready_ref = None
+        except RayActorError as error:
+            if error.actor_init_failed:  # the models cannot load (bad checkpoint, options): not transient
+                raise _FatalJobError(f"labeler actor failed to start: {_short(str(error))}") from None
+            self.replace(slot.index, slot.generation, str(error))
+        except Exception as error:
+            self.replace(slot.index, slot.generation, f"{type(error).__name__}: {error}")
+
+    def stop_actors(self) -> None:
+        import ray
+
+        for slot in self.slots:
+            try:
+                ray.kill(slot.handle, no_restart=True)
+            except Exception:
+                pass
+        self.slots = []
+
+    # shards
+
+    def dispatch(self, plan: JobPlan) -> None:
+        now = time.monotonic()
+        for shard in [s for s, at in self.waiting.items() if at <= now]:
+            del self.waiting[shard]
+            self.queue.appendleft(shard)
+        for slot in sorted((s for s in self.slots if s.ready), key=lambda s: len(s.inflight)):
+            while self.queue and len(slot.inflight) < IN_FLIGHT_PER_ACTOR:
+                shard = self.queue.popleft()
+                attempt = self.next_attempt.get(shard, 0)
+                self.next_attempt[shard] = attempt + 1
+                task = ShardTask(self.job_id, shard, attempt, plan.shard(shard).pairs)
+                self.calls[slot.handle.label_shard.remote(task)] = _Call(shard, attempt, slot.index, slot.generation)
+                slot.inflight.add(shard)
+                self.report.attempts[shard] = self.report.attempts.get(shard, 0) + 1
+                self.first_dispatch = self.first_dispatch or time.monotonic()
+        self.report.max_in_flight = max(self.report.max_in_flight, len(self.calls))
+
+    def collect(self, ref: Any) -> None:
+        import ray
+
+        call = self.calls.pop(ref)
+        slot = self.slots[call.slot]
+        if slot.generation == call.generation:
+            slot.inflight.discard(call.shard)
+        try:
+            result: ShardResult = ray.get(ref)
+        except Exception as error:
+            self.shard_failed(call, error)
+            return
+        self.committed[call.shard] = result.record
+        if result.labeled:
+            self.pairs_this_run += len(self.plan_pairs(call.shard))
+            self.report.actor_seconds += result.seconds
+        self.emit()
+
+    def shard_failed(self, call: _Call, error: Exception) -> None:
+        kind = _classify(error)
+        reason = f"{type(error).__name__}: {error}"
+        if kind == "actor":
+            self.replace(call.slot, call.generation, reason)
+        if kind == "deterministic":
+            self.failed[call.shard] = _short(reason, 500)
+            self.emit()
+            return
+        retries = self.retries.get(call.shard, 0) + 1
+        self.retries[call.shard] = retries
+        if retries > self.spec.max_retries:
+            self.failed[call.shard] = _short(f"gave up after {retries} attempts: {reason}", 500)
+            self.emit()
+            return
+        delay = min(BACKOFF_MAX_S, BACKOFF_BASE_S * 2 ** (retries - 1))
+        log.warning("job %s: shard %d retry %d in %.1f s (%s)", self.job_id, call.shard, retries, delay, reason[:200])
+        self.waiting[call.shard] = time.monotonic() + delay
+
+    def plan_pairs(self, shard: int) -> tuple[Any, ...]:
+        assert self.plan is not None
+        return self.plan.shard(shard).pairs
+
+    def wait_timeout(self) -> float:
+        timeout = POLL_S
+        if self.waiting:
+            timeout = min(timeout, max(0.0, min(self.waiting.values()) - time.monotonic()))
+        return timeout
+
+    # progress
+
+    def progress(self, state: JobState | None = None, error: str = "") -> JobProgress:
+        plan_shards = len(self.plan.shards) if self.plan else 0
+        running = len({c.shard for c in self.calls.values()})
+        counts = ShardCounts(
+            pending=max(0, plan_shards - len(self.committed) - len(self.failed) - running),
+            running=running,
+            committed=len(self.committed),
+            failed=len(self.failed),
+        )
+        total = self.plan.num_pairs if self.plan else 0
+        done = sum(r.rows for r in self.committed.values())
+        failed_rows = sum(r.n_failed for r in self.committed.values())
+        elapsed = time.monotonic() - self.first_dispatch if self.first_dispatch else 0.0
+        rate = self.pairs_this_run / elapsed if elapsed > 0 else 0.0
+        lost = sum(len(self.plan.shard(s).pairs) for s in self.failed) if self.plan else 0
+        remaining = max(0, total - done - lost)
+        if state is None:
+            state = "cancelling" if self.cancelling else "running"
+        return JobProgress(
+            state=state,
+            shards=counts,
+            pairs_total=total,
+            pairs_done=done,
+            pairs_failed=failed_rows,
+            pairs_per_second=rate,
+            eta_seconds=(remaining / rate if rate > 0 else None) if remaining else 0.0,
+            error=error,
+        )
+
+    def emit(self) -> None:
+        if self.report.progress.state not in ("succeeded", "failed", "cancelled"):
+            self.report.progress = self.progress()
+        if self.on_progress is not None:
+            try:
+                self.on_progress(self.report.progress)
+            except Exception:  # a broken progress sink must not stop the job
+                log.exception("job %s: on_progress failed", self.job_id)
+
+
+def _classify(error: Exception) -> str:
+    """'actor' (its actor is gone: replace and retry), 'transient' (retry) or 'deterministic' (give up)."""
+    from ray import exceptions as rx
+
+    if isinstance(error, rx.RayTaskError):
+        cause = error.cause if isinstance(error.cause, BaseException) else None
+        if isinstance(cause, OSError | MemoryError | TimeoutError):
+            return "transient"  # e.g. a network filesystem hiccup while writing the shard
+        return "deterministic"
+    if isinstance(error, rx.RayActorError | rx.WorkerCrashedError | rx.NodeDiedError | rx.OutOfMemoryError):
+        return "actor"
+    if isinstance(error, rx.LocalRayletDiedError):
+        return "actor"
+    if isinstance(error, rx.ObjectLostError | rx.ObjectStoreFullError | rx.OutOfDiskError | rx.RaySystemError):
+        return "transient"
+    return "deterministic"
+
+
+def _short(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m workers.driver --spec job.json --job-id J [--address auto] [--num-workers N]``.
+
+    Prints one JSON progress line per update; exit code 0 succeeded, 1 failed, 2 cancelled (SIGTERM cancels).
+    """
+    from workers.cluster import connect
+
+    parser = argparse.ArgumentParser(prog="python -m workers.driver", description=main.__doc__)
+    parser.add_argument("--spec", required=True, help="JSON file of a JobSpec")
+    parser.add_argument("--job-id", required=True)
+    parser.add_argument("--address", default="auto", help="'local', 'auto', '<head>:6379' or 'ray://<head>:10001'")
+    parser.add_argument("--num-workers", type=int, default=None)
+    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of a local Ray (--address local)")
+    args = parser.parse_args(argv)
+    with open(args.spec) as f:
+        spec = JobSpec.model_validate_json(f.read())
+    cancel = {"requested": False}
+
+    def on_term(signum: int, frame: Any) -> None:
+        cancel["requested"] = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    if args.address == "local":
+        connect("local", num_cpus=args.num_cpus)
+    else:
+        connect(args.address)
+
+    def show(progress: JobProgress) -> None:
+        print(json.dumps(progress.model_dump(mode="json")), flush=True)
+
+    final = run_job(spec, args.job_id, show, lambda: cancel["requested"], args.num_workers)
+    return {"succeeded": 0, "cancelled": 2}.get(final.state, 1)
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main())
