@@ -78,7 +78,7 @@ class LabelStoreDataset(IterableDataset[LabeledScanPair]):
     def __init__(
         self,
         units: Sequence[Unit],
-        read_unit: Callable[[Unit], Any],
+        read_unit: Callable[..., Any],
         archive: Archive,
         epoch: int,
         seed: int = 0,

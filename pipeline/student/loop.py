@@ -64,7 +64,7 @@ class EpochLabels:
     """A committed store epoch as the loop consumes it, with its quality aggregates (NaN when unknown)."""
 
     units: Sequence[Unit]
-    read_unit: Callable[[Unit], Any]
+    read_unit: Callable[..., Any]
     pairs: int
     pairs_ok: int
     mean_gt_inlier_ratio: float  # tIR: the labels' inlier ratio under ground truth (monitoring only)

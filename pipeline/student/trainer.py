@@ -97,6 +97,7 @@ class StudentTrainer:
         self.epoch_done = -1  # last finished epoch
         self.consumed: dict[Unit, int] = {}  # progress inside the running epoch
         self.running_epoch: int | None = None
+        self.trained_pair_ids: list[str] = []  # pairs trained on by the last train_epoch call, in order
         if self.state_path.exists():
             self._load()
 
@@ -130,7 +131,7 @@ class StudentTrainer:
         self,
         epoch: int,
         units: Sequence[Unit],
-        read_unit: Callable[[Unit], Any],
+        read_unit: Callable[..., Any],
         segmenter: Segmenter | None,
         use_spd: bool,
         stop_after_steps: int | None = None,
@@ -151,10 +152,12 @@ class StudentTrainer:
         self.student.train()
         self.decoder.train()
         pairs = skipped = steps = 0
+        self.trained_pair_ids = []
         reg_total = spd_total = 0.0
         for batch in loader:
             items = [self._item(p, rng, segmenter if use_spd else None) for p in batch if p.source is not None]
             skipped += len(batch) - len(items)
+            self.trained_pair_ids.extend(p.pair_id for p in batch if p.source is not None)
             if items:
                 reg, spd = self._step(items, generator, use_spd)
                 reg_total, spd_total, pairs, steps = reg_total + reg, spd_total + spd, pairs + len(items), steps + 1

@@ -1,0 +1,96 @@
+"""The unsupervised loop end to end on a local Ray: labeling jobs into a store, the student trained on it, the
+teacher updated, resume after an interrupted epoch."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from pipeline.archives import open_archive
+from pipeline.fcgf import FCGFConfig, load_checkpoint
+from pipeline.student.loop import LoopConfig, UnsupervisedLoop
+from pipeline.student.trainer import StudentConfig, StudentTrainer
+from schemas.jobs import JobSpec, PairSelection, TeacherSpec
+from workers.store import open_store
+from workers.training import epoch_labels, in_process_labeling
+
+TINY = FCGFConfig(encoder_channels=(8, 16, 16, 16), decoder_channels=(16, 16, 16, 16), conv1_kernel_size=3)
+
+
+@pytest.fixture(scope="module")
+def loop_archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
+
+    out = tmp_path_factory.mktemp("loop")
+    sequences = (SynthSequence(name="00", split="train", frames=45), SynthSequence(name="06", split="val", frames=40))
+    synthesize(out, SynthConfig(seed=5, layouts=("kitti",), kitti_lidar="hdl32e", sequences=sequences))
+    return out / "kitti"
+
+
+def base_spec(archive: Path, store: Path) -> JobSpec:
+    return JobSpec(
+        archive_root=str(archive),
+        pairs=PairSelection(protocol="train", split="train"),
+        teacher=TeacherSpec(version="placeholder"),
+        labeler="nn",
+        labeler_options={"max_labels": 800},
+        store=str(store),
+        shard_size=2,
+    )
+
+
+def test_two_epochs_label_train_and_update_the_teacher(ray_local: None, loop_archive: Path, tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    config = LoopConfig(epochs=2, i_end=2, student=StudentConfig(fcgf=TINY), val_pairs_per_bin=1, run_name="t")
+    archive = open_archive("kitti", loop_archive)
+    loop = UnsupervisedLoop(
+        archive, tmp_path / "run", config, in_process_labeling(base_spec(loop_archive, store)), None
+    )
+    records = loop.run()
+    assert [r.epoch for r in records] == [0, 1]
+    assert [r.i_max for r in records] == [1, 2]
+    assert [r.teacher_update for r in records] == ["copy", "ema"]
+    assert all(r.pairs_ok > 0 and 0 <= r.tir <= 1 for r in records)
+    labels = open_store(str(store))
+    assert labels.epochs() == [0, 1]
+    assert [labels.epoch(e).manifest.teacher_version for e in (0, 1)] == ["t-e000", "t-e001"]
+    for epoch in (0, 1, 2):
+        load_checkpoint(tmp_path / "run" / "teachers" / f"teacher-e{epoch:03d}.pt")
+    assert (tmp_path / "run" / "checkpoints" / "best.pt").is_file()
+    rows = list(csv.DictReader((tmp_path / "run" / "epochs.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    # a new loop over the same folder has nothing left to do
+    again = UnsupervisedLoop(
+        archive, tmp_path / "run", config, in_process_labeling(base_spec(loop_archive, store)), None
+    )
+    assert again.next_epoch == 2 and len(again.run()) == 2
+
+
+def test_an_interrupted_epoch_resumes_without_repeating_or_skipping(
+    ray_local: None, loop_archive: Path, tmp_path: Path
+) -> None:
+    from pipeline.fcgf import save_checkpoint
+    from pipeline.labeler.runner import build_teacher
+    from pipeline.student.loop import LabelRequest
+
+    store = tmp_path / "store"
+    teacher = tmp_path / "teacher.pt"
+    save_checkpoint(teacher, build_teacher(None, small=True))
+    label = in_process_labeling(base_spec(loop_archive, store).model_copy(update={"shard_size": 1}))
+    labels = label(LabelRequest(epoch=0, i_max=2, teacher_checkpoint=teacher, teacher_version="v0"))
+    archive = open_archive("kitti", loop_archive)
+    config = StudentConfig(fcgf=TINY, batch_size=1, checkpoint_every=1)
+    first = StudentTrainer(archive, tmp_path / "run", config, None)
+    assert first.train_epoch(0, labels.units, labels.read_unit, None, use_spd=False, stop_after_steps=1) is None
+    seen_before = list(first.trained_pair_ids)
+    resumed = StudentTrainer(archive, tmp_path / "run", config, None)  # a new process would load the same state
+    log = resumed.train_epoch(0, labels.units, labels.read_unit, None, use_spd=False)
+    assert log is not None
+    ok_ids = [r["pair_id"] for r in open_store(str(store)).epoch(0).read().to_pylist() if r["status"] == "ok"]
+    assert len(seen_before) == 1 and len(resumed.trained_pair_ids) >= 2
+    assert sorted(seen_before + resumed.trained_pair_ids) == sorted(ok_ids)
+    with pytest.raises(ValueError, match="already trained"):
+        resumed.train_epoch(0, labels.units, labels.read_unit, None, use_spd=False)
+    assert epoch_labels(str(store), 0, 0.0).pairs == len(ok_ids) + labels.pairs - labels.pairs_ok
