@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from tqdm import tqdm
 
@@ -26,6 +27,7 @@ from pipeline.registration import (
     Features,
     FpfhConfig,
     RansacConfig,
+    RegistrationResult,
     make_estimator,
     make_features,
 )
@@ -112,7 +114,7 @@ def evaluate_pairs(
     summary = summarize(
         [s[0] for s in scored], [s[1] for s in scored], [s[2] for s in scored], [s[3] for s in scored], bins
     )
-    return EvalReport(rows, summary, sum(r.error is not None for r in rows), config or {})
+    return EvalReport(rows, summary, len(rows) - len(scored), config or {})
 
 
 def _register(cache: _FeatureCache, estimator: Estimator, pair: ScanPair, seed: int) -> PairResult:
@@ -123,7 +125,12 @@ def _register(cache: _FeatureCache, estimator: Estimator, pair: ScanPair, seed: 
         return PairResult(
             pair.sequence, pair.source, pair.target, pair.distance_m, None, None, None, 0.0, None, None, str(error)
         )
-    result = estimator(source, target, seed)
+    estimator_error = None
+    try:
+        result = estimator(source, target, seed)
+    except ValueError as error:  # degenerate input: the pair counts as failed, with the identity as its estimate
+        result = RegistrationResult(np.eye(4), 0, 0.0)
+        estimator_error = f"estimator failed: {error}"
     rre = rte = success = None
     if pair.T_target_source is not None:
         rre, rte = pose_errors(result.T_target_source, pair.T_target_source)
@@ -139,6 +146,7 @@ def _register(cache: _FeatureCache, estimator: Estimator, pair: ScanPair, seed: 
         t_src + t_tgt + result.seconds,
         result.n_inliers,
         [float(v) for v in result.T_target_source.ravel()],
+        estimator_error,
     )
 
 

@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -153,7 +153,14 @@ class FcgfFeatures:
         return Features(description.points.astype(np.float64), description.features)
 
 
-ESTIMATORS: dict[str, Callable[..., Estimator]] = {"ransac": Ransac}
+def _sc2(**options: Any) -> Estimator:
+    """SC2-PCR (pipeline.labeler.sc2pcr), imported on use: that module imports this one."""
+    from pipeline.labeler.sc2pcr import Sc2PcrEstimator
+
+    return Sc2PcrEstimator(**options)
+
+
+ESTIMATORS: dict[str, Callable[..., Estimator]] = {"ransac": Ransac, "sc2": _sc2}
 
 
 def make_features(name: str, fpfh: FpfhConfig | None = None, device: str = "cpu") -> FeatureExtractor:

@@ -1,0 +1,444 @@
+"""SC2-PCR (Chen et al., CVPR 2022) as batched torch: second-order spatial compatibility hypotheses.
+
+The stages, each a function of tensors on any device (the device of the inputs):
+
+1. ``compatibility``: C_ij = | ||p_i - p_j|| - ||q_i - q_j|| |, SC = clamp(1 - C^2 / d^2, 0), hard = C < d,
+   hard_tight = C < d / 2 (dense N x N, built in row chunks).
+2. ``pick_seeds``: the leading eigenvector of SC by power iteration, then non-maximum suppression among
+   source points closer than the NMS radius; the ``seed_ratio * N`` best are seeds.
+3. ``second_order_compatibility``: SC2 = (hard_tight[seeds] @ hard_tight) * hard[seeds].
+4. ``generate_hypotheses``: every seed grows to its k1 most SC2-compatible correspondences, re-ranked to k2 by
+   the local SC2 inside that set; a weighted SVD (weights: leading eigenvector of the local SC) per seed.
+5. ``consensus`` / ``sc2pcr``: the hypothesis with most inliers, refined by weighted SVD on its inliers under
+   a looser threshold (``refine``), as the reference's ``post_refinement``.
+
+Degenerate input (fewer than 3 correspondences, NaN / inf, identical or collinear points on either side)
+raises ``DegenerateCorrespondences`` (a ``ValueError``) naming the cause, before any heavy tensor work; a
+labeler turns it into a failed row. Numerics: compatibilities in float32 on centred coordinates with exact
+(non-matmul) pairwise distances; every pose is float64.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.labeler.knn import feature_topk, mutual_mask
+from pipeline.registration import Features, RansacConfig, RegistrationResult
+
+_EXACT = "donot_use_mm_for_euclid_dist"  # cdist's matmul path loses ~0.06 m at 100 m coordinates in float32
+_MATCH_CHUNK = 1024  # query rows per float64 similarity block: 1024 x 8000 is 66 MB
+
+
+class DegenerateCorrespondences(ValueError):
+    """The correspondences cannot define a rigid transform; the message says why."""
+
+
+class Sc2PcrConfig(BaseModel):
+    """SC2-PCR with the reference implementation's KITTI settings (ZhiChen902/SC2-PCR, config_KITTI.json).
+
+    Sources: inlier_threshold 0.6, d_thre 0.6, ratio 0.2, k1 30, k2 20, max_points 8000 and nms_radius 0.1
+    come from config_KITTI.json; the 1.2 m / 20-iteration refinement from ``post_refinement`` (its KITTI
+    branch). METHOD.md's "d = 0.1" is the 3DMatch value (config_3DMatch.json) and its "NMS within 0.6 m" is
+    not in any reference config; the KITTI config's d_thre = 0.6 m equals the inlier threshold, as it should
+    for 0.3 m voxels. Power iteration: METHOD.md's 20 (the reference config says 10; both stop early once the
+    vector converges, so 20 only matters where 10 has not converged).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    inlier_threshold_m: float = Field(0.6, gt=0, description="residual below which a correspondence is an inlier")
+    compatibility_m: float = Field(0.6, gt=0, description="d: length-difference scale of SC (d_thre)")
+    power_iterations: int = Field(20, ge=1, description="power-iteration steps of the leading eigenvectors")
+    nms_radius_m: float = Field(0.1, ge=0, description="seeds: non-maximum suppression radius among source points")
+    seed_ratio: float = Field(0.2, gt=0, le=1, description="at most this share of the correspondences are seeds")
+    k1: int = Field(30, ge=3, description="first-stage consensus set size per seed")
+    k2: int = Field(20, ge=3, description="second-stage (re-ranked) consensus set size per seed")
+    max_correspondences: int = Field(8000, ge=3, description="larger inputs are subsampled (see generate_hypotheses)")
+    refine_threshold_m: float = Field(1.2, gt=0, description="inlier threshold of the final refinement")
+    refine_iterations: int = Field(20, ge=0, description="refinement rounds at most (0: no refinement)")
+    chunk_rows: int = Field(
+        1024, ge=1, description="rows per block of the N x N work; 1024 x 8000 float32 blocks are 33 MB each"
+    )
+
+
+@dataclass(frozen=True)
+class Compatibility:
+    """First-order spatial compatibility of N correspondences."""
+
+    sc: torch.Tensor  # (N, N) float32 clamp(1 - C^2 / d^2, 0)
+    hard: torch.Tensor  # (N, N) bool C < d
+    hard_tight: torch.Tensor  # (N, N) bool C < d / 2
+
+
+@dataclass(frozen=True)
+class Hypotheses:
+    """One rigid transform per seed."""
+
+    T_target_source: torch.Tensor  # (H, 4, 4) float64
+    seed_rows: torch.Tensor  # (H,) int64 input rows of the seeds
+    used_rows: torch.Tensor  # (N',) int64 input rows that entered (all of them unless subsampled)
+
+    def __len__(self) -> int:
+        return len(self.seed_rows)
+
+
+@dataclass(frozen=True)
+class Sc2PcrResult:
+    T_target_source: torch.Tensor  # (4, 4) float64, the refined best hypothesis
+    inlier_mask: torch.Tensor  # (N,) bool over the input rows: residual < inlier_threshold_m under the result
+    n_inliers: int
+    best_hypothesis: int  # row of ``hypotheses`` that won the inlier count (before refinement)
+    hypotheses: Hypotheses
+
+
+def check_correspondences(src: torch.Tensor, tgt: torch.Tensor) -> None:
+    """Raise DegenerateCorrespondences unless src, tgt are finite (N, 3), N >= 3, neither side collinear."""
+    if src.ndim != 2 or src.shape[1] != 3 or src.shape != tgt.shape:
+        raise DegenerateCorrespondences(
+            f"need two (N, 3) tensors of one shape, got {tuple(src.shape)}, {tuple(tgt.shape)}"
+        )
+    if len(src) < 3:
+        raise DegenerateCorrespondences(f"need at least 3 correspondences, got {len(src)}")
+    for name, points in (("source", src), ("target", tgt)):
+        bad = int((~torch.isfinite(points).all(dim=1)).sum())
+        if bad:
+            raise DegenerateCorrespondences(f"{bad} of {len(points)} {name} points are NaN or infinite")
+        centred = points.double() - points.double().mean(dim=0)
+        sv = torch.linalg.svdvals(centred)  # spread along the principal axes, descending
+        scale = float(sv[0])
+        if scale < 1e-9:
+            raise DegenerateCorrespondences(f"all {len(points)} {name} points are identical")
+        if float(sv[1]) < 1e-6 * scale:
+            raise DegenerateCorrespondences(f"the {len(points)} {name} points are collinear")
+
+
+def compatibility(src: torch.Tensor, tgt: torch.Tensor, d: float, chunk: int = 1024) -> Compatibility:
+    """SC, hard and hard_tight of correspondences src[i] <-> tgt[i], (N, 3) each; blocks of ``chunk`` rows."""
+    src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
+    tgt32 = (tgt - tgt.mean(dim=0)).float()
+    n = len(src32)
+    sc = torch.empty((n, n), dtype=torch.float32, device=src.device)
+    hard = torch.empty((n, n), dtype=torch.bool, device=src.device)
+    tight = torch.empty((n, n), dtype=torch.bool, device=src.device)
+    for first in range(0, n, chunk):
+        rows = slice(first, first + chunk)
+        cross = torch.cdist(src32[rows], src32, compute_mode=_EXACT)
+        cross.sub_(torch.cdist(tgt32[rows], tgt32, compute_mode=_EXACT)).abs_()
+        torch.lt(cross, d, out=hard[rows])
+        torch.lt(cross, d / 2, out=tight[rows])
+        torch.mul(cross, cross, out=sc[rows])
+        sc[rows].mul_(-1.0 / d**2).add_(1.0).clamp_(min=0.0)
+    return Compatibility(sc, hard, tight)
+
+
+def leading_eigenvector(M: torch.Tensor, iterations: int) -> torch.Tensor:
+    """Power iteration from the ones vector: (B, n, n) or (n, n) non-negative -> (B, n) or (n,), unit norm.
+
+    Stops early once the vector no longer changes (torch.allclose), as the reference does.
+    """
+    batched = M.ndim == 3
+    mat = M if batched else M[None]
+    vec = torch.ones(mat.shape[0], mat.shape[1], 1, dtype=mat.dtype, device=mat.device)
+    for _ in range(iterations):
+        nxt = torch.bmm(mat, vec)
+        nxt = nxt / (torch.linalg.vector_norm(nxt, dim=1, keepdim=True) + 1e-6)
+        converged = torch.allclose(nxt, vec)
+        vec = nxt
+        if converged:
+            break
+    out = vec[..., 0]
+    return out if batched else out[0]
+
+
+def pick_seeds(
+    src: torch.Tensor, scores: torch.Tensor, radius_m: float, max_seeds: int, chunk: int = 1024
+) -> torch.Tensor:
+    """(S,) int64 seed rows: local maxima of ``scores`` (N,) within ``radius_m`` of src (N, 3), best first.
+
+    As the reference: rows are ranked by score * is_local_max, so when fewer than ``max_seeds`` rows are local
+    maxima the rest are filled with the remaining rows (score 0 ties keep input order).
+    """
+    src32 = (src - src.mean(dim=0)).float()
+    is_max = torch.empty(len(src32), dtype=torch.bool, device=src.device)
+    for first in range(0, len(src32), chunk):
+        rows = slice(first, first + chunk)
+        near = torch.cdist(src32[rows], src32, compute_mode=_EXACT) < radius_m
+        beaten = near & (scores[None, :] > scores[rows, None])  # a neighbour scores higher
+        is_max[rows] = ~beaten.any(dim=1)
+    ranked = torch.argsort(scores * is_max, descending=True, stable=True)
+    return ranked[:max_seeds]
+
+
+def second_order_compatibility(
+    hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor, chunk: int = 1024
+) -> torch.Tensor:
+    """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows]: (S, N) float32 common tight neighbours.
+
+    hard, hard_tight (N, N) bool; the counts are exact in float32 (integers below 2^24).
+    """
+    tight = hard_tight.float()
+    blocks = []
+    for first in range(0, len(rows), chunk):
+        r = rows[first : first + chunk]
+        blocks.append((tight[r] @ tight) * hard[r])
+    if not blocks:
+        return tight.new_zeros((0, tight.shape[1]))
+    return torch.cat(blocks)
+
+
+def weighted_svd(src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Weighted Kabsch: the (B, 4, 4) float64 T minimising sum_k w_k ||R src_k + t - tgt_k||^2 per batch.
+
+    src, tgt (B, K, 3) or (K, 3) (then the result is (4, 4)); weights (B, K) or (K,), >= 0, need not sum to 1
+    (all zero gives some rotation, never NaN). A reflection (det < 0) is turned into the nearest rotation.
+    """
+    squeeze = src.ndim == 2
+    a = (src[None] if squeeze else src).double()
+    b = (tgt[None] if squeeze else tgt).double()
+    w = torch.ones(a.shape[:2], dtype=torch.float64, device=a.device) if weights is None else weights.double()
+    w = w[None] if squeeze and w.ndim == 1 else w
+    w = w / w.sum(dim=1, keepdim=True).clamp(min=1e-12)
+    mu_a = (w[..., None] * a).sum(dim=1, keepdim=True)  # (B, 1, 3) weighted centroids
+    mu_b = (w[..., None] * b).sum(dim=1, keepdim=True)
+    cov = (a - mu_a).transpose(1, 2) @ (w[..., None] * (b - mu_b))  # (B, 3, 3)
+    U, _, Vh = torch.linalg.svd(cov)
+    V = Vh.transpose(1, 2)
+    # flip the axis of the smallest singular value where V U^T would be a reflection
+    sign = torch.where(torch.linalg.det(V @ U.transpose(1, 2)) < 0, -1.0, 1.0).to(a.dtype)
+    D = torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], dim=1))
+    R = V @ D @ U.transpose(1, 2)
+    T = torch.eye(4, dtype=torch.float64, device=a.device).repeat(len(a), 1, 1)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = mu_b[:, 0] - (R @ mu_a[:, 0, :, None])[..., 0]
+    return T[0] if squeeze else T
+
+
+def _gather_sets(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """points (S, K, 3) or (N, 3) gathered by index (S, k) -> (S, k, 3)."""
+    if points.ndim == 2:
+        return points[index]
+    return torch.gather(points, 1, index[..., None].expand(-1, -1, 3))
+
+
+def _local_cross(src_sets: torch.Tensor, tgt_sets: torch.Tensor) -> torch.Tensor:
+    """(S, k, k) |length differences| within each set of (S, k, 3) correspondences."""
+    return (
+        torch.cdist(src_sets, src_sets, compute_mode=_EXACT) - torch.cdist(tgt_sets, tgt_sets, compute_mode=_EXACT)
+    ).abs()
+
+
+def generate_hypotheses(
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    config: Sc2PcrConfig,
+    weights: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> Hypotheses:
+    """One hypothesis per seed of the correspondences src[i] <-> tgt[i] (N, 3).
+
+    Inputs with more than ``max_correspondences`` rows are subsampled first: the highest ``weights`` (N,) when
+    given (confidences, e.g. DCRM scores), else a random subset drawn with ``generator`` (seed 0 when None).
+    Raises DegenerateCorrespondences on degenerate input.
+    """
+    check_correspondences(src, tgt)
+    used = _subsample(len(src), config.max_correspondences, weights, generator, src.device)
+    p, q = src[used].float(), tgt[used].float()
+    p, q = p - p.mean(dim=0), q - q.mean(dim=0)  # float32 local work on centred points; poses use the raw ones
+    n, d, chunk = len(p), config.compatibility_m, config.chunk_rows
+    compat = compatibility(p, q, d, chunk)
+    hard, tight = compat.hard, compat.hard_tight
+    # seeds: confident (leading eigenvector of SC) and spread out (NMS in the source)
+    confidence = leading_eigenvector(compat.sc, config.power_iterations)
+    del compat  # frees SC before the float copy of hard_tight is made
+    seeds = pick_seeds(p, confidence, config.nms_radius_m, max(1, int(n * config.seed_ratio)), chunk)
+    sc2 = second_order_compatibility(hard, tight, seeds, chunk)
+    del hard, tight
+    # first stage: the k1 most SC2-compatible rows of each seed, the seed itself first
+    k1 = min(config.k1, n)
+    sc2[torch.arange(len(seeds), device=sc2.device), seeds] = float("inf")
+    knn = torch.topk(sc2, k1, dim=1).indices  # (S, k1) rows into p / q
+    del sc2
+    src_k1, tgt_k1 = _gather_sets(p, knn), _gather_sets(q, knn)
+    # second stage: re-rank the set by its local SC2 with the seed (common hard neighbours inside the set)
+    local_hard = (_local_cross(src_k1, tgt_k1) < d).float()  # (S, k1, k1)
+    local_sc2 = (local_hard[:, :1, :] @ local_hard)[:, 0]  # (S, k1)
+    k2 = min(config.k2, k1)
+    fine = torch.topk(local_sc2, k2, dim=1).indices  # (S, k2) positions inside the k1 set
+    rows_k2 = torch.gather(knn, 1, fine)  # (S, k2) rows into p / q
+    src_k2, tgt_k2 = _gather_sets(src_k1, fine), _gather_sets(tgt_k1, fine)
+    # weights: leading eigenvector of the local first-order SC (zero diagonal), as the reference
+    local_sc = (1.0 - _local_cross(src_k2, tgt_k2).square() / d**2).clamp(min=0.0)
+    local_sc.diagonal(dim1=1, dim2=2).zero_()
+    set_weights = leading_eigenvector(local_sc, config.power_iterations)  # (S, k2)
+    T = weighted_svd(src[used][rows_k2], tgt[used][rows_k2], set_weights)  # raw coordinates, float64
+    return Hypotheses(T_target_source=T, seed_rows=used[seeds], used_rows=used)
+
+
+def _subsample(
+    n: int, limit: int, weights: torch.Tensor | None, generator: torch.Generator | None, device: torch.device
+) -> torch.Tensor:
+    if n <= limit:
+        return torch.arange(n, device=device)
+    if weights is not None:
+        return torch.sort(torch.topk(weights, limit).indices).values
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    pick = torch.randperm(n, generator=gen, device=gen.device)[:limit]
+    return torch.sort(pick).values.to(device)
+
+
+def consensus(
+    hypotheses: Hypotheses | torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, threshold_m: float, chunk: int = 4096
+) -> torch.Tensor:
+    """(H, N) bool: ||R_k src_i + t_k - tgt_i|| < threshold_m for every hypothesis k and correspondence i.
+
+    The squared residual expands into a dot product of a 16-vector per hypothesis and one per correspondence,
+    |p|^2 + |q|^2 + |t|^2 + 2 (R^T t).p - 2 t.q - 2 <R, q p^T>, so all pairs are one float64 matmul.
+    """
+    T = hypotheses.T_target_source if isinstance(hypotheses, Hypotheses) else hypotheses
+    T = (T[None] if T.ndim == 2 else T).double()
+    p, q = src.double(), tgt.double()
+    origin = p.mean(dim=0)  # centre both sides so that the expanded terms stay small
+    p, q = p - origin, q - origin
+    R = T[:, :3, :3]
+    t = T[:, :3, 3] + (R @ origin) - origin  # the same transform for the centred points
+    per_hyp = torch.cat(
+        [(t * t).sum(dim=1, keepdim=True), 2 * (R.transpose(1, 2) @ t[..., None])[..., 0], -2 * t, -2 * R.flatten(1)],
+        dim=1,
+    )  # (H, 16)
+    per_corr = torch.cat([torch.ones_like(p[:, :1]), p, q, (q[:, :, None] * p[:, None, :]).flatten(1)], dim=1)
+    base = (p * p).sum(dim=1) + (q * q).sum(dim=1)  # (N,)
+    out = torch.empty((len(T), len(p)), dtype=torch.bool, device=src.device)
+    for first in range(0, len(T), chunk):
+        squared = per_hyp[first : first + chunk] @ per_corr.T + base
+        torch.lt(squared, threshold_m**2, out=out[first : first + chunk])
+    return out
+
+
+def refine(
+    T_target_source: torch.Tensor,
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    threshold_m: float,
+    iterations: int,
+    weights: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The reference's post-refinement: weighted SVD on the inliers under ``threshold_m``, repeated.
+
+    Weights 1 / (1 + (r / threshold)^2) of the residuals r (times ``weights`` (N,) when given); stops when the
+    inlier count no longer changes or fewer than 3 inliers remain. (4, 4) float64 in and out.
+    """
+    T = T_target_source.double()
+    a, b = src.double(), tgt.double()
+    previous = -1
+    for _ in range(iterations):
+        residual = torch.linalg.vector_norm(a @ T[:3, :3].T + T[:3, 3] - b, dim=1)
+        inlier = residual < threshold_m
+        count = int(inlier.sum())
+        if count == previous or count < 3:
+            break
+        previous = count
+        w = 1.0 / (1.0 + (residual[inlier] / threshold_m) ** 2)
+        if weights is not None:
+            w = w * weights[inlier].double()
+        T = weighted_svd(a[inlier], b[inlier], w)
+    return T
+
+
+def sc2pcr(
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    config: Sc2PcrConfig | None = None,
+    weights: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> Sc2PcrResult:
+    """SC2-PCR on correspondences src[i] <-> tgt[i] (N, 3): best hypothesis by inlier count, then refined.
+
+    ``weights`` (N,) >= 0 are optional correspondence confidences: they pick the subset when N exceeds
+    ``max_correspondences`` and multiply the refinement's weights. Inliers are counted over all N rows.
+    Raises DegenerateCorrespondences (a ValueError) on degenerate input.
+    """
+    cfg = config or Sc2PcrConfig()
+    hyps = generate_hypotheses(src, tgt, cfg, weights, generator)
+    counts = consensus(hyps, src, tgt, cfg.inlier_threshold_m).sum(dim=1)
+    best = int(torch.argmax(counts))  # first of the tied maxima
+    T = refine(hyps.T_target_source[best], src, tgt, cfg.refine_threshold_m, cfg.refine_iterations, weights)
+    mask = consensus(T, src, tgt, cfg.inlier_threshold_m)[0]
+    return Sc2PcrResult(T, mask, int(mask.sum()), best, hyps)
+
+
+class Sc2PcrEstimatorConfig(BaseModel):
+    """Feature NN matching (Euclidean, source -> target) + SC2-PCR, for the registration evaluator."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    n_points: int = Field(5000, ge=3, description="random keypoints kept per cloud before matching (protocol)")
+    mutual_filter: bool = Field(False, description="keep only mutual feature nearest neighbours (protocol: off)")
+    sc2: Sc2PcrConfig = Sc2PcrConfig()
+    device: str = Field("cpu", description="torch device of matching and SC2-PCR")
+
+
+class Sc2PcrEstimator:
+    """The ``sc2`` estimator: same input and protocol as ``Ransac`` with SC2-PCR instead of RANSAC.
+
+    ``config`` may be a RansacConfig, since the evaluator hands every estimator its ``ransac`` section: then
+    only its matching settings (n_points, mutual_filter) are used and SC2-PCR runs with its KITTI defaults.
+    ``n_inliers`` of the result counts correspondences within SC2-PCR's inlier threshold (0.6 m).
+    Degenerate input (e.g. fewer than 3 keypoints) raises DegenerateCorrespondences.
+    """
+
+    def __init__(self, config: Sc2PcrEstimatorConfig | RansacConfig | None = None) -> None:
+        if isinstance(config, RansacConfig):
+            config = Sc2PcrEstimatorConfig(n_points=config.n_points, mutual_filter=config.mutual_filter)
+        self.config = config or Sc2PcrEstimatorConfig()
+
+    def __call__(self, source: Features, target: Features, seed: int) -> RegistrationResult:
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        start = time.perf_counter()
+        src_points, src_desc = _random_keypoints(source, cfg.n_points, rng)
+        tgt_points, tgt_desc = _random_keypoints(target, cfg.n_points, rng)
+        device = torch.device(cfg.device)
+        src_rows, tgt_rows = match_features(
+            torch.from_numpy(src_desc).to(device), torch.from_numpy(tgt_desc).to(device), cfg.mutual_filter
+        )
+        p = torch.from_numpy(src_points).to(device)[src_rows]
+        q = torch.from_numpy(tgt_points).to(device)[tgt_rows]
+        generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
+        result = sc2pcr(p, q, cfg.sc2, generator=generator)
+        return RegistrationResult(
+            result.T_target_source.cpu().numpy().copy(), result.n_inliers, time.perf_counter() - start
+        )
+
+
+def match_features(
+    src_descriptors: torch.Tensor, tgt_descriptors: torch.Tensor, mutual: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Euclidean nearest target descriptor of every source descriptor (A, D), (B, D) -> rows (K,), (K,) int64.
+
+    FPFH descriptors are not normalised, so the ranking is by ||a - b||^2 = |a|^2 - 2 a.b + |b|^2, computed
+    as the dot product of [2a, -1] and [b, |b|^2] (float64) with the chunked ``feature_topk``.
+    """
+    a, b = src_descriptors.double(), tgt_descriptors.double()
+    queries = torch.cat([2 * a, -torch.ones_like(a[:, :1])], dim=1)
+    keys = torch.cat([b, b.square().sum(dim=1, keepdim=True)], dim=1)
+    _, nn = feature_topk(queries, keys, 1, chunk=_MATCH_CHUNK)
+    src_rows = torch.arange(len(a), device=a.device)
+    tgt_rows = nn[:, 0]
+    if mutual:
+        back_queries = torch.cat([2 * b, -torch.ones_like(b[:, :1])], dim=1)
+        back_keys = torch.cat([a, a.square().sum(dim=1, keepdim=True)], dim=1)
+        _, back = feature_topk(back_queries, back_keys, 1, chunk=_MATCH_CHUNK)
+        keep = mutual_mask(tgt_rows, back[:, 0])
+        src_rows, tgt_rows = src_rows[keep], tgt_rows[keep]
+    return src_rows, tgt_rows
+
+
+def _random_keypoints(features: Features, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(points (M, 3) float64, descriptors (M, D) float32) of at most ``n`` random keypoints (as Ransac)."""
+    if len(features.points) > n:
+        keep = rng.permutation(len(features.points))[:n]
+        return features.points[keep].astype(np.float64), features.descriptors[keep]
+    return features.points.astype(np.float64), features.descriptors

@@ -1,0 +1,269 @@
+"""SC2-PCR: its stages against float64 numpy references, planted outliers, and FPFH matches on real pairs."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from pipeline.archives import open_archive
+from pipeline.archives.formats import read_ply
+from pipeline.evaluate import EvalConfig, run_evaluation
+from pipeline.geometry import random_rigid, transform_points, voxel_downsample_indices
+from pipeline.labeler.sc2pcr import (
+    DegenerateCorrespondences,
+    Sc2PcrConfig,
+    Sc2PcrEstimator,
+    compatibility,
+    consensus,
+    leading_eigenvector,
+    match_features,
+    pick_seeds,
+    sc2pcr,
+    second_order_compatibility,
+    weighted_svd,
+)
+from pipeline.metrics import pose_errors
+from pipeline.pairs import pairs_of_archive, with_ground_truth
+from pipeline.registration import Features, Fpfh, RansacConfig, make_estimator
+
+
+@pytest.fixture(scope="module")
+def koide(shared_data):
+    folder = shared_data / "hdl32e_pair_koide" / "small_gicp"
+    source, _ = read_ply(folder / "source.ply")
+    target, _ = read_ply(folder / "target.ply")
+    return source, target, np.loadtxt(folder / "T_target_source.txt")
+
+
+def _as_torch(*arrays):
+    return [torch.from_numpy(np.ascontiguousarray(a)) for a in arrays]
+
+
+# --- weighted SVD ---------------------------------------------------------------------------------------------
+
+
+def test_weighted_svd_recovers_a_known_transform_and_ignores_zero_weight_rows():
+    rng = np.random.default_rng(0)
+    T = random_rigid(rng, 180.0, 30.0)
+    src = rng.uniform(-20, 20, size=(50, 3))
+    tgt = transform_points(T, src)
+    tgt[:10] += rng.uniform(-50, 50, size=(10, 3))  # corrupted rows, weight 0
+    weights = rng.uniform(0.2, 3.0, size=50)
+    weights[:10] = 0
+    est = weighted_svd(*_as_torch(src, tgt, weights))
+    assert est.dtype == torch.float64 and est.shape == (4, 4)
+    np.testing.assert_allclose(est.numpy(), T, atol=1e-9)
+    # without the weights the corrupted rows pull the estimate away
+    assert np.abs(weighted_svd(*_as_torch(src, tgt)).numpy() - T).max() > 0.1
+
+
+def test_weighted_svd_is_batched():
+    rng = np.random.default_rng(1)
+    Ts = np.stack([random_rigid(rng) for _ in range(4)])
+    src = rng.normal(size=(4, 12, 3)) * 5
+    tgt = np.einsum("bij,bkj->bki", Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
+    np.testing.assert_allclose(weighted_svd(*_as_torch(src, tgt)).numpy(), Ts, atol=1e-9)
+
+
+def test_weighted_svd_turns_a_reflection_into_the_best_rotation():
+    rng = np.random.default_rng(2)
+    src = rng.normal(size=(40, 3)) * [10.0, 3.0, 1.0]
+    tgt = src * [1.0, 1.0, -1.0] + rng.normal(scale=0.01, size=src.shape)  # a mirror image
+    weights = rng.uniform(0.5, 1.5, size=40)
+    T = weighted_svd(*_as_torch(src, tgt, weights)).numpy()
+    R = T[:3, :3]
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    # scipy's weighted Kabsch (a proper rotation by construction) on the weighted-centred sets
+    w = weights / weights.sum()
+    ref, _ = Rotation.align_vectors(tgt - w @ tgt, src - w @ src, weights=weights)
+    np.testing.assert_allclose(R, ref.as_matrix(), atol=1e-6)
+
+
+# --- compatibility, seeds, SC2 against numpy --------------------------------------------------------------------
+
+
+def _planted(rng, n, outlier_ratio, noise_m=0.05, points=None):
+    """(src, tgt, T, is_inlier): inliers are T src + noise, outliers random within the target cloud's extent."""
+    T = random_rigid(rng, 180.0, 20.0)
+    src = points[rng.choice(len(points), n, replace=False)].astype(np.float64) if points is not None else None
+    if src is None:
+        src = rng.uniform(-30, 30, size=(n, 3)) * [1.0, 1.0, 0.1]
+    tgt = transform_points(T, src) + rng.normal(scale=noise_m, size=(n, 3))
+    outlier = rng.random(n) < outlier_ratio
+    tgt[outlier] = rng.uniform(tgt.min(axis=0), tgt.max(axis=0), size=(int(outlier.sum()), 3))
+    return src, tgt, T, ~outlier
+
+
+def _numpy_cross(src, tgt):
+    ds = np.linalg.norm(src[:, None] - src[None], axis=2)
+    dt = np.linalg.norm(tgt[:, None] - tgt[None], axis=2)
+    return np.abs(ds - dt), ds
+
+
+def test_compatibility_matches_numpy():
+    rng = np.random.default_rng(3)
+    src, tgt, _, _ = _planted(rng, 90, 0.5, noise_m=0.1)
+    d = 0.6
+    cross, _ = _numpy_cross(src, tgt)
+    compat = compatibility(*_as_torch(src, tgt), d, chunk=32)  # several chunks
+    # float32 lengths of ~60 m carry ~5e-6 m of rounding, ~2e-5 in SC
+    np.testing.assert_allclose(compat.sc.numpy(), np.clip(1 - cross**2 / d**2, 0, None), atol=1e-4)
+    clear = np.abs(cross - d) > 1e-4
+    clear_tight = np.abs(cross - d / 2) > 1e-4
+    np.testing.assert_array_equal(compat.hard.numpy()[clear], (cross < d)[clear])
+    np.testing.assert_array_equal(compat.hard_tight.numpy()[clear_tight], (cross < d / 2)[clear_tight])
+    assert 0.2 < compat.hard.numpy().mean() < 0.9  # the case is not trivial
+
+
+def test_second_order_compatibility_matches_numpy():
+    rng = np.random.default_rng(4)
+    src, tgt, _, _ = _planted(rng, 70, 0.6, noise_m=0.1)
+    compat = compatibility(*_as_torch(src, tgt), 0.6)
+    rows = torch.tensor([0, 5, 17, 33, 69])
+    hard, tight = compat.hard.numpy().astype(np.float64), compat.hard_tight.numpy().astype(np.float64)
+    expected = (tight[rows.numpy()] @ tight) * hard[rows.numpy()]
+    np.testing.assert_array_equal(
+        second_order_compatibility(compat.hard, compat.hard_tight, rows, chunk=2).numpy(), expected
+    )
+    assert expected.max() > 5
+
+
+def test_leading_eigenvector_matches_eigh():
+    rng = np.random.default_rng(5)
+    src, tgt, _, _ = _planted(rng, 60, 0.5)
+    sc = compatibility(*_as_torch(src, tgt), 0.6).sc
+    _, vectors = np.linalg.eigh(sc.double().numpy())
+    reference = np.abs(vectors[:, -1])  # Perron vector of a non-negative matrix, sign fixed
+    np.testing.assert_allclose(leading_eigenvector(sc.double(), 200).numpy(), reference, atol=1e-6)
+
+
+def test_pick_seeds_matches_a_numpy_nms():
+    rng = np.random.default_rng(6)
+    src = rng.uniform(0, 10, size=(120, 3))
+    scores = rng.random(120)
+    radius = 2.0
+    _, dist = _numpy_cross(src, src)
+    is_max = np.all((scores[:, None] >= scores[None, :]) | (dist >= radius), axis=1)
+    expected = np.argsort(-(scores * is_max), kind="stable")[:40]
+    seeds = pick_seeds(*_as_torch(src, scores), radius, 40, chunk=50)
+    np.testing.assert_array_equal(seeds.numpy(), expected)
+    assert 5 < is_max.sum() < 40  # suppression happened and the tail is filled as in the reference
+
+
+def test_consensus_matches_numpy_residuals():
+    rng = np.random.default_rng(7)
+    src, tgt, T, _ = _planted(rng, 200, 0.5, noise_m=0.3)
+    Ts = np.stack([T, random_rigid(rng), np.eye(4)])
+    mask = consensus(torch.from_numpy(Ts), *_as_torch(src, tgt), 0.6).numpy()
+    residual = np.linalg.norm(np.einsum("hij,nj->hni", Ts[:, :3, :3], src) + Ts[:, None, :3, 3] - tgt, axis=2)
+    clear = np.abs(residual - 0.6) > 1e-6
+    np.testing.assert_array_equal(mask[clear], (residual < 0.6)[clear])
+
+
+# --- end to end -----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("outlier_ratio", [0.9, 0.95])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sc2pcr_recovers_a_known_transform_among_outliers(koide, outlier_ratio, seed):
+    source, _, _ = koide
+    voxels = source[voxel_downsample_indices(source, 0.3)]
+    rng = np.random.default_rng(seed)
+    src, tgt, T, inlier = _planted(rng, 3000, outlier_ratio, noise_m=0.05, points=voxels)
+    result = sc2pcr(*_as_torch(src.astype(np.float32), tgt.astype(np.float32)))
+    rre, rte = pose_errors(result.T_target_source.numpy(), T)
+    assert rre < 5.0 and rte < 2.0, (rre, rte)
+    assert rre < 1.0 and rte < 0.2, (rre, rte)  # tighter than success: the refinement uses all inliers
+    assert result.T_target_source.dtype == torch.float64
+    # the inlier mask is the planted inlier set, up to outliers that happen to land near their true match
+    mask = result.inlier_mask.numpy()
+    assert mask[inlier].mean() > 0.95 and (mask & ~inlier).sum() <= 0.02 * inlier.sum() + 3
+    assert result.n_inliers == mask.sum()
+    assert len(result.hypotheses) == int(0.2 * 3000)
+
+
+def test_subsampling_above_max_correspondences_keeps_the_best_weighted():
+    rng = np.random.default_rng(8)
+    src, tgt, T, inlier = _planted(rng, 1500, 0.9)
+    weights = np.where(inlier, 0.9, 0.1) + rng.uniform(0, 0.05, size=1500)
+    result = sc2pcr(*_as_torch(src, tgt), Sc2PcrConfig(max_correspondences=400), torch.from_numpy(weights))
+    assert len(result.hypotheses.used_rows) == 400 and len(result.inlier_mask) == 1500
+    assert inlier[result.hypotheses.used_rows.numpy()].sum() == inlier.sum()  # every inlier kept (~150 < 400)
+    assert pose_errors(result.T_target_source.numpy(), T)[0] < 1.0
+
+
+@pytest.mark.parametrize(
+    ("src", "tgt", "message"),
+    [
+        (np.zeros((2, 3)), np.zeros((2, 3)), "at least 3 correspondences"),
+        (np.zeros((5, 3)), np.zeros((4, 3)), r"two \(N, 3\) tensors of one shape"),
+        (np.zeros((5, 2)), np.zeros((5, 2)), r"two \(N, 3\) tensors of one shape"),
+        (np.ones((6, 3)), np.arange(18.0).reshape(6, 3) ** 1.5, "all 6 source points are identical"),
+        (np.outer(np.arange(6.0), [1, 2, 3]), np.arange(18.0).reshape(6, 3) ** 1.5, "source points are collinear"),
+        (np.arange(18.0).reshape(6, 3) ** 1.5, np.outer(np.arange(6.0), [1, 0, 0]) + 4, "target points are collinear"),
+        (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [np.nan, 0, 0]]), np.eye(4, 3), "1 of 4 source points are NaN"),
+    ],
+)
+def test_degenerate_input_raises_a_clear_value_error(src, tgt, message):
+    with pytest.raises(DegenerateCorrespondences, match=message) as error:
+        sc2pcr(*_as_torch(np.asarray(src, dtype=np.float32), np.asarray(tgt, dtype=np.float32)))
+    assert isinstance(error.value, ValueError)
+
+
+def test_the_estimator_raises_on_too_few_keypoints():
+    few = Features(np.eye(3, dtype=np.float64)[:2], np.ones((2, 33), dtype=np.float32))
+    with pytest.raises(ValueError, match="at least 3 correspondences"):
+        Sc2PcrEstimator()(few, few, 0)
+
+
+def test_match_features_is_the_euclidean_nearest_neighbour():
+    rng = np.random.default_rng(9)
+    a = rng.uniform(0, 200, size=(300, 33)).astype(np.float32)  # FPFH-like: unnormalised histograms
+    b = rng.uniform(0, 200, size=(400, 33)).astype(np.float32)
+    src_rows, tgt_rows = match_features(*_as_torch(a, b))
+    expected = np.linalg.norm(a[:, None].astype(np.float64) - b[None], axis=2).argmin(axis=1)
+    np.testing.assert_array_equal(src_rows.numpy(), np.arange(300))
+    np.testing.assert_array_equal(tgt_rows.numpy(), expected)
+    src_m, tgt_m = match_features(*_as_torch(a, b), mutual=True)
+    back = np.linalg.norm(b[:, None].astype(np.float64) - a[None], axis=2).argmin(axis=1)
+    np.testing.assert_array_equal(src_m.numpy(), np.flatnonzero(back[expected] == np.arange(300)))
+    np.testing.assert_array_equal(tgt_m.numpy(), expected[src_m.numpy()])
+
+
+# --- FPFH correspondences: synthetic pairs > 10 m apart and the real HDL-32E pair ------------------------------
+
+
+def test_sc2_registers_fpfh_on_synthetic_pairs_beyond_10m(synthetic_archive):
+    archive = open_archive("kitti", synthetic_archive / "kitti")
+    far = [p for p in pairs_of_archive(archive, ["08"], "eval", seed=0) if 10.0 < p.distance_m < 15.0]
+    assert len(far) >= 2
+    fpfh, estimator = Fpfh(), make_estimator("sc2")
+    for pair in far[:2]:
+        source = fpfh(archive.load(pair.sequence, pair.source).points)
+        target = fpfh(archive.load(pair.sequence, pair.target).points)
+        result = estimator(source, target, 0)
+        rre, rte = pose_errors(result.T_target_source, pair.T_target_source)
+        assert rre < 5.0 and rte < 2.0, (pair, rre, rte)
+
+
+def test_sc2_registers_fpfh_on_the_real_hdl32e_pair(koide):
+    source, target, T_gt = koide
+    fpfh = Fpfh()
+    a, b = fpfh(source), fpfh(target)
+    estimator = make_estimator("sc2", config=RansacConfig())  # as the evaluator builds it
+    result = estimator(a, b, 0)
+    rre, rte = pose_errors(result.T_target_source, T_gt)
+    assert rre < 2.5 and rte < 0.3, (rre, rte)  # the bounds the RANSAC test holds on this pair
+    assert result.n_inliers > 100
+    np.testing.assert_array_equal(estimator(a, b, 0).T_target_source, result.T_target_source)  # seeded
+
+
+def test_the_evaluator_runs_the_sc2_estimator(koide_folder):
+    archive = open_archive("folder", koide_folder)
+    config = EvalConfig(estimator="sc2")
+    report = run_evaluation(archive, [with_ground_truth(archive.index("koide"), 0, 1)], config, progress=False)
+    (row,) = report.pairs
+    assert report.n_errors == 0 and row.error is None
+    assert row.success and row.rre_deg < 2.5 and row.rte_m < 0.3, row
+    assert report.config["estimator"] == "sc2"
