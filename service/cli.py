@@ -10,12 +10,16 @@ import typer
 
 from service.cli_common import open_archive_option, select_sequences
 from service.cli_seg import seg_app
+from service.cli_service import register as register_service_commands
+from service.cli_train import register as register_train_command
 
 if TYPE_CHECKING:
     from pipeline.synth.archive import SynthConfig
 
 app = typer.Typer(name="caesar", no_args_is_help=True, add_completion=False, help="CAESAR pseudo-label service")
 app.add_typer(seg_app, name="seg", help="the frozen segmentation model: train and evaluate")
+register_service_commands(app)  # serve, label, jobs, store
+register_train_command(app)  # train: the unsupervised loop
 
 
 class Dataset(str, Enum):
@@ -93,7 +97,7 @@ def evaluate(
     ] = None,
     features: Annotated[str, typer.Option(help="fpfh, or the path of an FCGF checkpoint")] = "fpfh",
     voxel: Annotated[float, typer.Option(min=0.01, help="voxel size (m) of the features")] = 0.3,
-    estimator: Annotated[str, typer.Option(help="estimator: ransac")] = "ransac",
+    estimator: Annotated[str, typer.Option(help="estimator: ransac, sc2")] = "ransac",
     max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations at most")] = 4_000_000,
     max_pairs_per_bin: Annotated[int | None, typer.Option(min=1, help="evenly subsample each bin (quick runs)")] = None,
     device: Annotated[str, typer.Option(help="torch device of learned features (cpu, cuda, cuda:1)")] = "cpu",

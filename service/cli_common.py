@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import typer
 
@@ -34,3 +35,22 @@ def select_sequences(archive: Archive, sequences: str | None, split: str | None,
     if not found:
         raise typer.BadParameter(f"no sequences of split {split!r} under {archive.root}", param_hint="--split")
     return found
+
+
+def parse_options(values: list[str] | None, option: str) -> dict[str, Any]:
+    """KEY=VALUE pairs (VALUE parsed as JSON when it parses, else kept as a string); dots nest keys."""
+    out: dict[str, Any] = {}
+    for item in values or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise typer.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=option)
+        try:
+            value: Any = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -42,3 +43,15 @@ def koide_folder(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) ->
     rows = [T_target_source[:3].ravel(), np.eye(4)[:3].ravel()]
     (folder / "poses.txt").write_text("".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows))
     return folder
+
+
+@pytest.fixture(scope="session")
+def ray_local() -> Iterator[None]:
+    """One private 2-CPU Ray for the whole session (4-7 s to start); fault tests run their own in a subprocess."""
+    import ray
+
+    from workers.cluster import connect
+
+    connect("local", num_cpus=2, object_store_memory=200 * 1024 * 1024)
+    yield
+    ray.shutdown()

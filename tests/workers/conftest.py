@@ -2,29 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from schemas.jobs import JobSpec, PairSelection, TeacherSpec
-
-RAY_OBJECT_STORE_BYTES = 200 * 1024 * 1024
-
-
-@pytest.fixture(scope="session")
-def ray_local() -> Iterator[None]:
-    """A private 2-CPU Ray for the session (4-7 s to start); fault tests use their own cluster in a subprocess."""
-    import ray
-
-    from workers.cluster import connect
-
-    if ray.is_initialized():
-        pytest.fail("a Ray connection exists already; the worker tests start their own")
-    connect("local", num_cpus=2, object_store_memory=RAY_OBJECT_STORE_BYTES)
-    yield
-    ray.shutdown()
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,272 @@
+"""The service's commands: ``caesar serve``, ``caesar label``, ``caesar jobs`` and ``caesar store stats``.
+
+``label`` submits a job to a running service (``--url``, ``--token``) and follows it with a progress bar, or
+runs it in this process with ``--local`` (a local Ray, no service). Heavy imports stay inside the commands.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from service.cli_common import parse_options
+
+if TYPE_CHECKING:
+    import httpx
+
+    from schemas.jobs import JobProgress, JobSpec
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+UrlOpt = Annotated[str, typer.Option(envvar="CAESAR_URL", help="base URL of the service")]
+TokenOpt = Annotated[
+    str | None, typer.Option(envvar="CAESAR_TOKEN", help="bearer token of the service (env CAESAR_TOKEN)")
+]
+
+store_app = typer.Typer(no_args_is_help=True, help="label stores: statistics")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the service's commands to the ``caesar`` app."""
+    app.command()(serve)
+    app.command()(label)
+    app.command()(jobs)
+    app.add_typer(store_app, name="store", help="label stores: statistics of a committed epoch")
+
+
+def serve(
+    host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+) -> None:
+    """Run the REST service (one process: it owns the job table and drives the jobs; settings from CAESAR_*)."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings, SettingsError
+
+    try:
+        settings = Settings.from_env()
+    except SettingsError as error:
+        raise typer.BadParameter(str(error), param_hint="CAESAR_* environment") from None
+    # one worker on purpose: a second would be a second driver and a second writer of the job table
+    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, workers=1)
+
+
+def label(
+    archive_root: Annotated[str, typer.Option(help="archive root (under one of the service's data roots)")],
+    store: Annotated[str, typer.Option(help="label store: a name under the store roots, or a path")],
+    teacher_version: Annotated[str, typer.Option(help="name of the teacher (stored in every row)")],
+    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes or folder")] = "kitti",
+    epoch: Annotated[int, typer.Option(min=0)] = 0,
+    teacher_checkpoint: Annotated[str | None, typer.Option(help="FCGF checkpoint; default: random init")] = None,
+    small: Annotated[bool, typer.Option(help="random init of the small FCGF (demo / tests)")] = False,
+    labeler: Annotated[str, typer.Option(help="nn, eyoc or caesar")] = "caesar",
+    option: Annotated[
+        list[str] | None, typer.Option("--option", "-o", help="labeler option KEY=VALUE (value parsed as JSON)")
+    ] = None,
+    segmenter: Annotated[str | None, typer.Option(help="segmenter name (F_sem), e.g. unet")] = None,
+    segmenter_checkpoint: Annotated[str | None, typer.Option(help="segmenter checkpoint")] = None,
+    split: Annotated[str | None, typer.Option(help="archive split of the pairs")] = "train",
+    sequences: Annotated[str | None, typer.Option(help="comma-separated sequences (overrides --split)")] = None,
+    i_max: Annotated[int, typer.Option(min=1, help="largest frame interval")] = 1,
+    max_pairs: Annotated[int | None, typer.Option(min=1, help="label only the first N pairs")] = None,
+    shard_size: Annotated[int, typer.Option(min=1, help="pairs per shard")] = 8,
+    device: Annotated[str, typer.Option(help="torch device of the labeler actors")] = "cpu",
+    seed: Annotated[int, typer.Option(min=0)] = 0,
+    url: UrlOpt = DEFAULT_URL,
+    token: TokenOpt = None,
+    idempotency_key: Annotated[str | None, typer.Option(help="same key, same job (default: the spec's hash)")] = None,
+    local: Annotated[bool, typer.Option(help="run in this process on a local Ray instead of a service")] = False,
+    workers: Annotated[int | None, typer.Option(min=1, help="labeler actors (--local)")] = None,
+    wait: Annotated[bool, typer.Option(help="follow the job until it ends")] = True,
+) -> None:
+    """Label the pairs of an archive into a store epoch: through the service, or here with --local."""
+    spec = _spec(
+        dataset=dataset,
+        archive_root=archive_root,
+        pairs={"split": split, "sequences": _csv(sequences), "i_max": i_max, "seed": seed, "max_pairs": max_pairs},
+        teacher={"version": teacher_version, "checkpoint": teacher_checkpoint, "small": small},
+        segmenter=None if segmenter is None else {"name": segmenter, "checkpoint": segmenter_checkpoint},
+        labeler=labeler,
+        labeler_options=parse_options(option, "--option"),
+        store=store,
+        epoch=epoch,
+        shard_size=shard_size,
+        device=device,
+    )
+    final = _label_locally(spec, workers) if local else _label_remotely(spec, url, token, idempotency_key, wait)
+    if final is not None and final.state != "succeeded":
+        raise typer.Exit(1)
+
+
+def jobs(
+    url: UrlOpt = DEFAULT_URL,
+    token: TokenOpt = None,
+    state: Annotated[str | None, typer.Option(help="only jobs in this state")] = None,
+    limit: Annotated[int, typer.Option(min=1, max=1000)] = 50,
+) -> None:
+    """List the service's jobs, newest first."""
+    params: dict[str, Any] = {"limit": limit} | ({"state": state} if state else {})
+    with _client(url, token) as client:
+        found = _checked(client.get("/jobs", params=params))["jobs"]
+    typer.echo(f"{'id':<16}  {'state':<10}  {'pairs':>11}  {'failed':>6}  {'store':<28}  created")
+    for job in found:
+        pairs = f"{job['pairs_done']}/{job['pairs_total']}"
+        typer.echo(
+            f"{job['id']:<16}  {job['state']:<10}  {pairs:>11}  {job['pairs_failed']:>6}  "
+            f"{_tail(job['spec']['store'], 28):<28}  {job['created_at'][:19]}"
+        )
+
+
+@store_app.command("stats")
+def store_stats(
+    store: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="the store folder")],
+    epoch: Annotated[int, typer.Option(min=0, help="committed epoch")],
+    as_json: Annotated[bool, typer.Option("--json", help="print the statistics as JSON")] = False,
+    failed_limit: Annotated[int, typer.Option(min=0, help="failed pairs to list")] = 20,
+) -> None:
+    """Counts by status and distance bin, quantiles of inlier ratio and AR, failed pairs of one epoch."""
+    from service.stores import StoreNotFound, epoch_stats
+
+    path = store.resolve()
+    try:
+        stats = epoch_stats(path, str(store), epoch, failed_limit)
+    except StoreNotFound as error:
+        raise typer.BadParameter(str(error), param_hint="STORE/--epoch") from None
+    if as_json:
+        typer.echo(stats.model_dump_json(indent=1))
+        return
+    typer.echo(f"store {store}, epoch {epoch}, teacher {', '.join(stats.teacher_versions)}: {stats.pairs} pairs")
+    typer.echo("status: " + ", ".join(f"{k} {v}" for k, v in sorted(stats.by_status.items())))
+    typer.echo(f"{'distance (m)':<14}{'pairs':>7}{'ok':>7}{'failed':>8}{'median inlier':>15}")
+    for row in stats.by_distance:
+        median = "-" if row.gt_inlier_ratio_median is None else f"{row.gt_inlier_ratio_median:.3f}"
+        failed = row.total - row.by_status.get("ok", 0)
+        typer.echo(f"{row.bin:<14}{row.total:>7}{row.by_status.get('ok', 0):>7}{failed:>8}{median:>15}")
+    levels = " ".join(f"q{round(q * 100):02d}" for q in stats.quantile_levels)
+    typer.echo(f"{'quantiles':<16}{levels}")
+    for column, values in stats.quantiles.items():
+        typer.echo(f"{column:<16}" + ("-" if values is None else " ".join(f"{v:.3f}" for v in values)))
+    for pair in stats.failed_pairs:
+        typer.echo(f"failed {pair.pair_id} ({pair.sequence} {pair.source}->{pair.target}): {pair.error}")
+    if stats.failed_total > len(stats.failed_pairs):
+        typer.echo(f"... {stats.failed_total - len(stats.failed_pairs)} more failed pairs")
+
+
+# -- helpers -----------------------------------------------------------------------------------------------------
+def _spec(**fields: Any) -> JobSpec:
+    from pydantic import ValidationError
+
+    from schemas.jobs import JobSpec
+
+    try:
+        return JobSpec.model_validate(fields)
+    except ValidationError as error:
+        names = ", ".join(".".join(str(p) for p in e["loc"]) for e in error.errors())
+        raise typer.BadParameter(f"invalid job ({names}): {error}") from None
+
+
+def _csv(value: str | None) -> tuple[str, ...]:
+    return tuple(s.strip() for s in value.split(",") if s.strip()) if value else ()
+
+
+def _tail(text: str, width: int) -> str:
+    return text if len(text) <= width else "..." + text[-(width - 3) :]
+
+
+def _client(url: str, token: str | None) -> httpx.Client:
+    import httpx
+
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    return httpx.Client(base_url=url, headers=headers, timeout=30.0)
+
+
+def _checked(response: httpx.Response) -> dict[str, Any]:
+    """The JSON body of a 2xx response; anything else is a usage error with the service's message."""
+    if response.is_success:
+        body: dict[str, Any] = response.json()
+        return body
+    try:
+        detail = response.json().get("detail", response.text)
+    except ValueError:
+        detail = response.text
+    if isinstance(detail, list):  # validation errors: name the fields
+        detail = "; ".join(f"{'.'.join(str(p) for p in d.get('loc', []))}: {d.get('msg', '')}" for d in detail)
+    raise typer.BadParameter(f"the service answered {response.status_code}: {detail}")
+
+
+def _label_remotely(spec: JobSpec, url: str, token: str | None, key: str | None, wait: bool) -> JobProgress | None:
+    import httpx
+
+    from schemas.jobs import TERMINAL_STATES, JobProgress
+
+    headers = {"Idempotency-Key": key} if key else {}
+    try:
+        with _client(url, token) as client:
+            response = client.post("/jobs", json=spec.model_dump(mode="json"), headers=headers)
+            job = _checked(response)
+            verb = "submitted" if response.status_code == 201 else "already exists:"
+            typer.echo(f"job {verb} {job['id']} ({url}/jobs/{job['id']})")
+            if not wait:
+                return None
+            with _bar() as bar:
+                while True:
+                    _update_bar(bar, job["pairs_total"], job["pairs_done"], job["state"], job["pairs_failed"])
+                    if job["state"] in TERMINAL_STATES:
+                        break
+                    time.sleep(1.0)
+                    job = _checked(client.get(f"/jobs/{job['id']}"))
+    except httpx.HTTPError as error:
+        raise typer.BadParameter(f"cannot reach the service at {url}: {error}", param_hint="--url") from None
+    fields = {k: job[k] for k in ("shards", "pairs_total", "pairs_done", "pairs_failed", "error")}
+    final = JobProgress.model_validate(fields | {"state": job["state"]})
+    _report(final, job["id"])
+    return final
+
+
+def _label_locally(spec: JobSpec, workers: int | None) -> JobProgress:
+    import uuid
+
+    from workers import cluster, driver
+
+    cpus = os.environ.get("CAESAR_RAY_NUM_CPUS")
+    cluster.connect("local", num_cpus=int(cpus) if cpus else None)
+    job_id = f"local-{spec.spec_hash()[:8]}-{uuid.uuid4().hex[:6]}"
+    try:
+        with _bar() as bar:
+
+            def show(progress: JobProgress) -> None:
+                _update_bar(bar, progress.pairs_total, progress.pairs_done, progress.state, progress.pairs_failed)
+
+            final = driver.run_job(spec, job_id, on_progress=show, num_workers=workers)
+            show(final)
+    finally:
+        cluster.shutdown()
+    _report(final, job_id)
+    return final
+
+
+def _bar() -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=0, unit="pair", desc="queued", dynamic_ncols=True)
+
+
+def _update_bar(bar: Any, total: int, done: int, state: str, failed: int) -> None:
+    if total and bar.total != total:
+        bar.total = total
+    bar.set_description(state)
+    bar.set_postfix(failed=failed, refresh=False)
+    bar.update(max(0, done - bar.n))
+
+
+def _report(final: JobProgress, job_id: str) -> None:
+    typer.echo(
+        f"job {job_id}: {final.state}, {final.pairs_done}/{final.pairs_total} pairs "
+        f"({final.pairs_failed} failed rows, {final.shards.failed} failed shards)"
+        + (f": {final.error}" if final.error else "")
+    )

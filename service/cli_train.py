@@ -1,0 +1,171 @@
+"""``caesar train``: the unsupervised teacher-student loop, then the final student's evaluation and plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from service.cli_common import open_archive_option, parse_options
+
+if TYPE_CHECKING:
+    from pipeline.student.loop import EpochRecord, LoopConfig
+    from schemas.jobs import JobSpec
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)
+
+
+def train(
+    root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root (train and val splits)")],
+    out: Annotated[Path, typer.Option(help="run folder: store/, teachers/, checkpoints/, epochs.csv, plots")] = Path(
+        "runs/caesar"
+    ),
+    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes, folder")] = "kitti",
+    epochs: Annotated[int, typer.Option(min=1)] = 4,
+    i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch (progressive training)")] = 11,
+    labeler: Annotated[str, typer.Option(help="caesar, eyoc or nn")] = "caesar",
+    labeler_option: Annotated[
+        list[str] | None, typer.Option(help="labeler config field, KEY=VALUE (dots nest), repeatable")
+    ] = None,
+    segmenter: Annotated[str, typer.Option(help="F_sem: unet, oracle, precomputed or a plugin")] = "unet",
+    segmenter_checkpoint: Annotated[Path | None, typer.Option(help="F_sem checkpoint (unet: caesar seg train)")] = None,
+    small: Annotated[bool, typer.Option(help="the narrow FCGF (16/32/64/96) for CPU runs")] = True,
+    shard_size: Annotated[int, typer.Option(min=1, help="pairs per labeling shard")] = 4,
+    workers: Annotated[int | None, typer.Option(min=1, help="labeler actors (default: one per CPU)")] = None,
+    max_pairs_per_epoch: Annotated[int | None, typer.Option(min=1, help="cap the labeled pairs of an epoch")] = None,
+    ray_address: Annotated[str, typer.Option(help="'local' (a private Ray) or a cluster address")] = "local",
+    url: Annotated[str | None, typer.Option(help="submit labeling jobs to this running service instead")] = None,
+    token: Annotated[str | None, typer.Option(envvar="CAESAR_TOKEN", help="the service's bearer token")] = None,
+    eval_pairs_per_bin: Annotated[int, typer.Option(min=1, help="test pairs per bin for the final evaluation")] = 5,
+    max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations of the final evaluation")] = 1_000_000,
+    device: Annotated[str, typer.Option(help="torch device of the trainer and the labelers")] = "cpu",
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Train a student FCGF without poses: teacher labels -> store -> student -> EMA teacher, epoch by epoch."""
+    from pydantic import ValidationError
+
+    from pipeline.fcgf import SMALL_FCGF, FCGFConfig
+    from pipeline.student.loop import LoopConfig
+    from pipeline.student.trainer import StudentConfig
+    from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
+
+    try:
+        config = LoopConfig(
+            epochs=epochs,
+            i_end=i_end,
+            student=StudentConfig(fcgf=SMALL_FCGF if small else FCGFConfig(), seed=seed),
+            run_name=f"{out.name}-{labeler}",
+        )
+        spec = JobSpec(
+            dataset=dataset,
+            archive_root=str(root.resolve()),
+            pairs=PairSelection(protocol="train", split="train", max_pairs=max_pairs_per_epoch),
+            teacher=TeacherSpec(version="set-per-epoch"),
+            segmenter=SegmenterSpec(
+                name=segmenter, checkpoint=str(segmenter_checkpoint.resolve()) if segmenter_checkpoint else None
+            ),
+            labeler=labeler,
+            labeler_options=parse_options(labeler_option, "--labeler-option"),
+            store=str((out / "store").resolve()),
+            shard_size=shard_size,
+            device=device,
+        )
+    except ValidationError as error:
+        raise typer.BadParameter(str(error)) from None
+    records = run_training(spec, out, config, device, url, token, workers, ray_address)
+    evaluate_run(spec, out, records, eval_pairs_per_bin, max_iterations, device, seed)
+
+
+def run_training(
+    spec: JobSpec,
+    out: Path,
+    config: LoopConfig,
+    device: str,
+    url: str | None,
+    token: str | None,
+    workers: int | None,
+    ray_address: str,
+) -> list[EpochRecord]:
+    """The loop with labeling in-process (local Ray / a cluster) or through a running service."""
+    from pipeline.labeler.base import LabelerOptionsError, labeler_config
+    from pipeline.segmentation.base import SegmenterError, make_segmenter
+    from pipeline.student.loop import UnsupervisedLoop
+
+    try:
+        labeler_config(spec.labeler, spec.labeler_options)
+    except LabelerOptionsError as error:
+        raise typer.BadParameter(str(error), param_hint="--labeler/--labeler-option") from None
+    archive = open_archive_option(spec.dataset, Path(spec.archive_root))
+    semantics = None
+    if spec.segmenter is not None:
+        try:
+            semantics = make_segmenter(spec.segmenter.name, spec.segmenter.checkpoint, device)
+        except (SegmenterError, ValueError, OSError) as error:
+            raise typer.BadParameter(str(error), param_hint="--segmenter/--segmenter-checkpoint") from None
+    if url is not None:
+        from service.client import service_labeling
+
+        label_epoch = service_labeling(spec, url, token)
+    else:
+        from workers.cluster import connect
+        from workers.training import in_process_labeling
+
+        connect(ray_address)
+        label_epoch = in_process_labeling(spec, num_workers=workers)
+    loop = UnsupervisedLoop(archive, out, config, label_epoch, semantics, device)
+    if loop.next_epoch:
+        typer.echo(f"resuming {out} at epoch {loop.next_epoch}")
+
+    def show(r: EpochRecord) -> None:
+        typer.echo(
+            f"epoch {r.epoch}: I_max {r.i_max}, {r.pairs_ok}/{r.pairs} pairs labeled, tIR {100 * r.tir:.1f} %, "
+            f"AR {r.ar_before:.2f} -> {r.ar_after:.2f}, L_reg {r.loss_reg:.3f}, L_SPD {r.loss_spd:.3f}, "
+            f"val rho1/rho5 {r.val_rho1:.3f}/{r.val_rho5:.3f}, labeling {r.label_seconds:.0f} s, "
+            f"training {r.train_seconds:.0f} s, teacher {r.teacher_update}"
+        )
+
+    return loop.run(on_epoch=show)
+
+
+def evaluate_run(
+    spec: JobSpec,
+    out: Path,
+    records: list[EpochRecord],
+    pairs_per_bin: int,
+    max_iterations: int,
+    device: str,
+    seed: int,
+    baselines: dict[str, str] | None = None,
+) -> None:
+    """Table 1 for the best student (chosen on the validation split) on the test split, and the PNG plots."""
+    from pipeline.archives import open_archive
+    from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
+    from pipeline.metrics import RecallSummary
+    from pipeline.pairs import pairs_of_archive
+    from pipeline.registration import RansacConfig
+    from pipeline.student.plots import plot_average_rank, plot_inlier_ratio, plot_recall_bars
+
+    archive = open_archive(spec.dataset, spec.archive_root)
+    test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed)
+    best = out / "checkpoints" / "best.pt"
+    summaries: dict[str, RecallSummary] = {}
+    for name, features in {"student": str(best), **(baselines or {})}.items():
+        config = EvalConfig(
+            features=features,
+            ransac=RansacConfig(max_iterations=max_iterations),
+            max_pairs_per_bin=pairs_per_bin,
+            device=device,
+            seed=seed,
+        )
+        report = run_evaluation(archive, test, config)
+        write_report(report, out / f"report_{name}.json")
+        summaries[name] = report.summary
+        typer.echo(format_recall_table(report.summary, f"\n{name} ({features}) + RANSAC on the test split"))
+    plot_recall_bars(summaries, out / "rr_per_bin.png")
+    plot_average_rank(records, out / "average_rank.png")
+    plot_inlier_ratio(records, out / "label_inlier_ratio.png")
+    typer.echo(f"\nrun folder: {out}\n  store: {spec.store}\n  checkpoints: {out / 'checkpoints'}")
+    typer.echo(f"  plots: {out}/rr_per_bin.png, average_rank.png, label_inlier_ratio.png\n  epochs: {out}/epochs.csv")

@@ -1,0 +1,248 @@
+"""Label stores as the service sees them: paths confined to the store roots, listings, and epoch statistics.
+
+Statistics are DuckDB aggregates over the ``pairs`` view of ``workers.store`` (only manifest-listed files, so a
+half-written epoch is never counted). They are cached per (store, epoch, manifest) since a committed epoch's
+files never change.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+DISTANCE_BINS: tuple[tuple[float, float], ...] = ((5, 10), (10, 20), (20, 30), (30, 40), (40, 50))
+OUT_OF_RANGE = "out_of_range"
+QUANTILES: tuple[float, ...] = (0.05, 0.25, 0.5, 0.75, 0.95)
+QUANTILE_COLUMNS = ("gt_inlier_ratio", "ar_before", "ar_after")
+_LIST_DEPTH = 3  # how deep under a store root GET /stores looks for stores
+
+
+class PathNotAllowed(ValueError):
+    """A path outside the configured roots (``..`` or a symlink that escapes), or one that does not exist."""
+
+
+class StoreNotFound(LookupError):
+    """No store of that name, or no such epoch in it."""
+
+
+def resolve_under(roots: Sequence[Path], value: str, *, must_exist: bool, what: str) -> Path:
+    """``value`` resolved (symlinks followed) and checked to lie under one of ``roots``.
+
+    A relative ``value`` is taken relative to each root in turn (the first root that has it, else the first
+    root). Raises PathNotAllowed with a message naming the roots.
+    """
+    if "\x00" in value:
+        raise PathNotAllowed(f"{what} contains a NUL byte")
+    if "://" in value:
+        raise PathNotAllowed(f"{what} {value!r}: only local paths under the configured roots are served")
+    given = Path(value).expanduser()
+    candidates = [given] if given.is_absolute() else [root / given for root in roots]
+    try:
+        chosen = next((c for c in candidates if c.exists()), candidates[0])
+        resolved = chosen.resolve(strict=False)
+        exists = resolved.exists()
+    except (OSError, RuntimeError) as error:  # symlink loops, names too long
+        raise PathNotAllowed(f"{what} {value!r} cannot be resolved: {error}") from None
+    if not any(resolved == root or resolved.is_relative_to(root) for root in roots):
+        listed = ", ".join(str(r) for r in roots)
+        raise PathNotAllowed(f"{what} {value!r} resolves to {resolved}, outside the allowed roots ({listed})")
+    if must_exist and not exists:
+        raise PathNotAllowed(f"{what} {value!r} does not exist (resolved to {resolved})")
+    return resolved
+
+
+def store_name(roots: Sequence[Path], path: Path) -> str:
+    """The name of a store path in the API: its path relative to the first root that holds it."""
+    for root in roots:
+        if path == root or path.is_relative_to(root):
+            return path.relative_to(root).as_posix() or "."
+    raise PathNotAllowed(f"store {path} is outside the store roots")
+
+
+class StoreSummary(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    path: str
+    epochs: list[int]
+
+
+def _epochs(path: Path) -> list[int] | None:
+    """The committed epochs of the store at ``path``; None when it is not a store."""
+    from workers.store import open_store
+
+    try:
+        return sorted(open_store(str(path)).epochs())
+    except Exception:  # not a store (or an unreadable one): leave it out of the listing
+        return None
+
+
+def list_stores(roots: Sequence[Path]) -> list[StoreSummary]:
+    """The stores a few folders deep under each root (a store's own folders are not searched)."""
+    found: dict[Path, StoreSummary] = {}
+    for root in roots:
+        level = [root] if root.is_dir() else []
+        for _ in range(_LIST_DEPTH):
+            following: list[Path] = []
+            for folder in level:
+                for child in _subfolders(folder):
+                    if child in found:
+                        continue
+                    epochs = _epochs(child)
+                    if epochs is None:
+                        following.append(child)
+                    else:
+                        found[child] = StoreSummary(name=store_name(roots, child), path=str(child), epochs=epochs)
+            level = following
+    return sorted(found.values(), key=lambda s: s.name)
+
+
+def _subfolders(folder: Path) -> list[Path]:
+    try:
+        return sorted(p for p in folder.iterdir() if p.is_dir() and not p.is_symlink())
+    except OSError:
+        return []
+
+
+# -- statistics ------------------------------------------------------------------------------------------------
+class BinCounts(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    bin: str  # "5-10", ..., "40-50", or "out_of_range"
+    total: int
+    by_status: dict[str, int]
+    gt_inlier_ratio_median: float | None = None
+
+
+class FailedPair(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    pair_id: str
+    sequence: str
+    source: int
+    target: int
+    status: str
+    error: str
+
+
+class EpochStats(BaseModel):
+    """``GET /stores/{name}/epochs/{E}/stats``."""
+
+    model_config = ConfigDict(extra="forbid")
+    store: str
+    epoch: int
+    teacher_versions: list[str]
+    pairs: int
+    by_status: dict[str, int]
+    by_distance: list[BinCounts]
+    quantile_levels: list[float] = Field(default_factory=lambda: list(QUANTILES))
+    quantiles: dict[str, list[float] | None]  # column -> values at quantile_levels (None: no values, or NaN ones)
+    failed_total: int
+    failed_pairs: list[FailedPair]  # the first ``failed_limit`` by pair id
+    failed_limit: int
+
+
+def _bin_case() -> str:
+    cases = " ".join(f"WHEN distance_m >= {lo} AND distance_m < {hi} THEN '{lo}-{hi}'" for lo, hi in DISTANCE_BINS)
+    return f"CASE {cases} ELSE '{OUT_OF_RANGE}' END"
+
+
+_CACHE_SIZE = 64
+_cache: OrderedDict[tuple[str, int, str], EpochStats] = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def epoch_stats(path: Path, name: str, epoch: int, failed_limit: int = 100) -> EpochStats:
+    """The statistics of one committed epoch; StoreNotFound when the store or the epoch does not exist."""
+    from workers.store import StoreError, open_store
+
+    try:
+        store = open_store(str(path))
+        epochs = store.epochs()
+    except StoreError:
+        raise StoreNotFound(f"no label store {name!r}") from None
+    if epoch not in epochs:
+        raise StoreNotFound(f"store {name!r} has no committed epoch {epoch}; committed: {epochs}")
+    key = (str(path), epoch, f"{failed_limit}:{_manifest_key(store, epoch)}")
+    with _cache_lock:
+        if key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key]
+    stats = _compute(store, name, epoch, failed_limit)
+    with _cache_lock:
+        _cache[key] = stats
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
+    return stats
+
+
+def _manifest_key(store: Any, epoch: int) -> str:
+    """What identifies an epoch's content: its manifest (re-committing an epoch changes it)."""
+    manifest = store.epoch(epoch).manifest
+    dump = getattr(manifest, "model_dump_json", None)
+    return dump() if callable(dump) else repr(manifest)
+
+
+def _compute(store: Any, name: str, epoch: int, failed_limit: int) -> EpochStats:
+    db = store.connect()
+    try:
+        where = "WHERE epoch = ?"
+        by_status = dict(db.execute(f"SELECT status, count(*) FROM pairs {where} GROUP BY status", [epoch]).fetchall())
+        teachers = [
+            str(t)
+            for (t,) in db.execute(f"SELECT DISTINCT teacher_version FROM pairs {where} ORDER BY 1", [epoch]).fetchall()
+        ]
+        rows = db.execute(
+            f"SELECT {_bin_case()} AS bin, status, count(*) FROM pairs {where} GROUP BY ALL", [epoch]
+        ).fetchall()
+        medians = dict(
+            db.execute(
+                f"SELECT {_bin_case()} AS bin, median(gt_inlier_ratio) FROM pairs {where} GROUP BY ALL", [epoch]
+            ).fetchall()
+        )
+        levels = "[" + ", ".join(str(q) for q in QUANTILES) + "]"
+        quantile_sql = ", ".join(f"quantile_cont({c}, {levels})" for c in QUANTILE_COLUMNS)
+        values = db.execute(f"SELECT {quantile_sql} FROM pairs {where} AND status = 'ok'", [epoch]).fetchone()
+        failed_where = f"{where} AND status <> 'ok'"
+        failed_total_row = db.execute(f"SELECT count(*) FROM pairs {failed_where}", [epoch]).fetchone()
+        failed = db.execute(
+            f"SELECT pair_id, sequence, source, target, status, coalesce(error, '') FROM pairs {failed_where} "
+            "ORDER BY pair_id LIMIT ?",
+            [epoch, failed_limit],
+        ).fetchall()
+    finally:
+        db.close()
+    bins = [f"{lo}-{hi}" for lo, hi in DISTANCE_BINS] + [OUT_OF_RANGE]
+    by_bin: dict[str, dict[str, int]] = {b: {} for b in bins}
+    for bin_name, status, n in rows:
+        by_bin[str(bin_name)][str(status)] = int(n)
+    quantiles: dict[str, list[float] | None] = {}
+    for column, value in zip(QUANTILE_COLUMNS, values or (None,) * len(QUANTILE_COLUMNS), strict=True):
+        numbers = None if value is None else [float(v) for v in value]
+        quantiles[column] = None if numbers is None or any(math.isnan(v) for v in numbers) else numbers
+    return EpochStats(
+        store=name,
+        epoch=epoch,
+        teacher_versions=teachers,
+        pairs=sum(int(n) for n in by_status.values()),
+        by_status={str(k): int(v) for k, v in by_status.items()},
+        by_distance=[
+            BinCounts(
+                bin=b,
+                total=sum(by_bin[b].values()),
+                by_status=by_bin[b],
+                gt_inlier_ratio_median=None if medians.get(b) is None else float(medians[b]),
+            )
+            for b in bins
+        ],
+        quantiles=quantiles,
+        failed_total=int(failed_total_row[0]) if failed_total_row else 0,
+        failed_pairs=[
+            FailedPair(pair_id=str(p), sequence=str(s), source=int(a), target=int(b), status=str(st), error=str(e))
+            for p, s, a, b, st, e in failed
+        ],
+        failed_limit=failed_limit,
+    )

@@ -1,0 +1,309 @@
+"""The service end to end: a real uvicorn server, the real Ray driver and label store, the synthetic archive.
+
+One local Ray per test session (2 CPUs) serves the in-process server; the kill-and-restart test runs the
+service as a subprocess (its own local Ray), SIGKILLs its process group mid-job and starts it again on the
+same job table. Every server and Ray started here is stopped here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+pytest.importorskip("workers.driver", reason="the Ray driver (workers/driver.py) is not there yet")
+pytest.importorskip("workers.cluster", reason="workers/cluster.py is not there yet")
+
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from schemathesis.checks import not_a_server_error
+
+TOKEN = "e2e-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+ROOT = Path(__file__).resolve().parents[2]
+JOB_TIMEOUT_S = 420.0
+
+pytestmark = pytest.mark.slow
+
+
+@dataclass
+class Server:
+    url: str
+    stores: Path
+    job_db: Path
+
+
+def free_socket() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    return sock
+
+
+def job_body(store: str, max_pairs: int, teacher: str = "t0", **overrides: Any) -> dict[str, Any]:
+    """A job over the synthetic test sequence's evaluation pairs (58 of them, across the distance bins)."""
+    body: dict[str, Any] = {
+        "dataset": "kitti",
+        "archive_root": "kitti",
+        "pairs": {"protocol": "eval", "split": "test", "max_pairs": max_pairs},
+        "teacher": {"version": teacher, "small": True},
+        "labeler": "nn",
+        "labeler_options": {"max_labels": 500},
+        "store": store,
+        "shard_size": 2,
+        "max_retries": 2,
+    }
+    return body | overrides
+
+
+def wait_for(client: httpx.Client, job_id: str, states: set[str], timeout_s: float = JOB_TIMEOUT_S) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        job = client.get(f"/jobs/{job_id}").json()
+        if job["state"] in states:
+            return job
+        if job["state"] in ("failed", "cancelled", "succeeded"):
+            pytest.fail(f"job {job_id} ended {job['state']}: {job['error']} {job['errors']}")
+        assert time.monotonic() < deadline, f"job {job_id} still {job['state']} after {timeout_s} s: {job}"
+        time.sleep(0.25)
+
+
+def store_rows(path: Path, epoch: int = 0) -> tuple[int, int]:
+    """(rows, distinct pair ids) of a committed epoch, read with DuckDB through the store."""
+    from workers.store import open_store
+
+    db = open_store(str(path)).connect()
+    try:
+        row = db.execute("SELECT count(*), count(DISTINCT pair_id) FROM pairs WHERE epoch = ?", [epoch]).fetchone()
+    finally:
+        db.close()
+    assert row is not None
+    return int(row[0]), int(row[1])
+
+
+@pytest.fixture(scope="module")
+def server(ray_local: None, synthetic_archive: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """The real app on uvicorn in a thread, on a free loopback port, driving jobs on the session's Ray."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    base = tmp_path_factory.mktemp("service")
+    settings = Settings(
+        data_roots=(synthetic_archive,),
+        store_roots=(base / "stores",),
+        job_db=base / "jobs.duckdb",
+        token=TOKEN,
+        ray_num_cpus=2,
+        num_workers=1,
+        max_concurrent_jobs=2,
+        progress_interval_s=0.2,
+    )
+    (base / "stores").mkdir()
+    sock = free_socket()
+    port = sock.getsockname()[1]
+    config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
+    uvi = uvicorn.Server(config)
+    thread = threading.Thread(target=uvi.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while not uvi.started:
+        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
+        time.sleep(0.05)
+    yield Server(url, base / "stores", base / "jobs.duckdb")
+    uvi.should_exit = True
+    thread.join(60)
+    sock.close()
+
+
+@pytest.fixture
+def client(server: Server) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.url, headers=AUTH, timeout=30.0) as http:
+        yield http
+
+
+def test_a_job_labels_every_pair_once_and_the_stats_count_them(client: httpx.Client, server: Server) -> None:
+    response = client.post("/jobs", json=job_body("e2e/a", max_pairs=6))
+    assert response.status_code == 201, response.text
+    job = wait_for(client, response.json()["id"], {"succeeded"})
+    assert job["pairs_done"] == job["pairs_total"] == 6 and job["shards"]["committed"] == 3
+    assert store_rows(server.stores / "e2e" / "a") == (6, 6)
+
+    stores = client.get("/stores").json()["stores"]
+    assert {"name": "e2e/a", "path": str(server.stores / "e2e" / "a"), "epochs": [0]} in stores
+    stats = client.get("/stores/e2e/a/epochs/0/stats")
+    assert stats.status_code == 200, stats.text
+    body = stats.json()
+    assert body["pairs"] == 6 and sum(body["by_status"].values()) == 6 and body["teacher_versions"] == ["t0"]
+    assert sum(b["total"] for b in body["by_distance"]) == 6
+    assert [b["bin"] for b in body["by_distance"]] == ["5-10", "10-20", "20-30", "30-40", "40-50", "out_of_range"]
+    assert body["failed_total"] == len(body["failed_pairs"]) == 6 - body["by_status"].get("ok", 0)
+    assert client.get("/stores/e2e/a/epochs/1/stats").status_code == 404
+
+    kinds = [e["kind"] for e in client.get(f"/jobs/{job['id']}/events").json()["events"]]
+    assert kinds[0] == "created" and kinds.count("state") >= 2
+    metrics = client.get("/metrics").text
+    assert "caesar_pairs_labeled_total" in metrics and 'caesar_jobs{state="succeeded"}' in metrics
+    again = client.post("/jobs", json=job_body("e2e/a", max_pairs=6))
+    assert again.status_code == 200 and again.json()["id"] == job["id"]
+
+
+def test_two_jobs_into_two_stores_do_not_interfere(client: httpx.Client, server: Server) -> None:
+    first = client.post("/jobs", json=job_body("e2e/b", max_pairs=4, teacher="tb")).json()["id"]
+    second = client.post("/jobs", json=job_body("e2e/c", max_pairs=6, teacher="tc")).json()["id"]
+    assert first != second
+    jobs = [wait_for(client, job_id, {"succeeded"}) for job_id in (first, second)]
+    assert [j["pairs_done"] for j in jobs] == [4, 6]
+    assert store_rows(server.stores / "e2e" / "b") == (4, 4)
+    assert store_rows(server.stores / "e2e" / "c") == (6, 6)
+    for name, teacher in (("b", "tb"), ("c", "tc")):
+        stats = client.get(f"/stores/e2e/{name}/epochs/0/stats").json()
+        assert stats["teacher_versions"] == [teacher]
+
+
+def test_200_concurrent_reads_while_a_job_runs_then_cancel(
+    client: httpx.Client, server: Server, record_property: pytest.RecordProperty
+) -> None:
+    job_id = client.post("/jobs", json=job_body("e2e/d", max_pairs=20)).json()["id"]
+    wait_for(client, job_id, {"running"}, timeout_s=60)
+
+    async def burst() -> list[tuple[int, float]]:
+        limits = httpx.Limits(max_connections=200, max_keepalive_connections=200)
+        async with httpx.AsyncClient(base_url=server.url, limits=limits, timeout=60.0) as http:
+
+            async def one() -> tuple[int, float]:
+                start = time.perf_counter()
+                response = await http.get(f"/jobs/{job_id}")
+                return response.status_code, time.perf_counter() - start
+
+            return await asyncio.gather(*(one() for _ in range(200)))
+
+    results = asyncio.run(burst())
+    assert [status for status, _ in results] == [200] * 200
+    latencies = sorted(seconds * 1000 for _, seconds in results)
+    p50, p99 = statistics.median(latencies), latencies[int(0.99 * len(latencies)) - 1]
+    record_property("get_job_p50_ms", round(p50, 1))
+    record_property("get_job_p99_ms", round(p99, 1))
+    print(f"\n200 concurrent GET /jobs/{{id}} while a job runs: p50 {p50:.1f} ms, p99 {p99:.1f} ms")
+
+    cancelled = client.post(f"/jobs/{job_id}/cancel")
+    assert cancelled.status_code == 200 and cancelled.json()["state"] in ("cancelling", "cancelled")
+    job = wait_for(client, job_id, {"cancelled", "succeeded"})
+    if job["state"] == "cancelled":  # nothing published for a cancelled job
+        from workers.store import open_store
+
+        assert 0 not in open_store(str(server.stores / "e2e" / "d")).epochs()
+        assert client.post(f"/jobs/{job_id}/cancel").status_code == 409
+
+
+# -- the service dies mid-job -----------------------------------------------------------------------------------
+def start_service(env: dict[str, str], port: int, log: Path) -> subprocess.Popen[bytes]:
+    """``caesar serve`` in its own process group (so SIGKILL takes its local Ray along)."""
+    code = "import sys; from service.cli import app; sys.argv = ['caesar', *sys.argv[1:]]; app()"
+    with log.open("ab") as out:
+        return subprocess.Popen(
+            [sys.executable, "-c", code, "serve", "--port", str(port), "--log-level", "warning"],
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+
+
+def wait_healthy(url: str, proc: subprocess.Popen[bytes], log: Path, timeout_s: float = 90.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the service exited ({proc.returncode}): {log.read_text()[-3000:]}"
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    pytest.fail(f"the service did not come up: {log.read_text()[-3000:]}")
+
+
+def stop_group(proc: subprocess.Popen[bytes], sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+
+
+def test_a_killed_service_resumes_the_job_on_restart(synthetic_archive: Path, tmp_path: Path) -> None:
+    stores = tmp_path / "stores"
+    stores.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("CAESAR_", "RAY_ADDRESS"))}
+    env |= {
+        "CAESAR_DATA_ROOTS": str(synthetic_archive),
+        "CAESAR_STORE_ROOTS": str(stores),
+        "CAESAR_JOB_DB": str(tmp_path / "jobs.duckdb"),
+        "CAESAR_TOKEN": TOKEN,
+        "CAESAR_RAY_NUM_CPUS": "1",
+        "CAESAR_NUM_WORKERS": "1",
+        "CAESAR_PROGRESS_INTERVAL_S": "0.1",
+        "PYTHONPATH": str(ROOT),
+    }
+    sock = free_socket()
+    port = sock.getsockname()[1]
+    sock.close()
+    url, log = f"http://127.0.0.1:{port}", tmp_path / "service.log"
+    proc = start_service(env, port, log)
+    try:
+        wait_healthy(url, proc, log)
+        with httpx.Client(base_url=url, headers=AUTH, timeout=30.0) as client:
+            job_id = client.post("/jobs", json=job_body("killed", max_pairs=16)).json()["id"]
+            deadline = time.monotonic() + JOB_TIMEOUT_S
+            while (job := client.get(f"/jobs/{job_id}").json())["pairs_done"] < 2:
+                assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
+                time.sleep(0.1)
+        assert job["pairs_done"] < job["pairs_total"] == 16, "the job finished before the kill"
+        stop_group(proc, signal.SIGKILL)
+
+        proc = start_service(env, port, log)
+        wait_healthy(url, proc, log)
+        with httpx.Client(base_url=url, headers=AUTH, timeout=30.0) as client:
+            job = wait_for(client, job_id, {"succeeded"})
+            events = client.get(f"/jobs/{job_id}/events").json()["events"]
+        assert job["attempts"] == 2 and job["pairs_done"] == 16
+        assert "resumed" in [e["kind"] for e in events]
+        assert store_rows(stores / "killed") == (16, 16)
+    finally:
+        stop_group(proc, signal.SIGTERM)
+
+
+# -- fuzzing the OpenAPI schema: no 5xx ---------------------------------------------------------------------------
+def test_the_api_answers_no_5xx(server: Server) -> None:
+    """Every operation of /openapi.json, a bounded number of generated requests each, with the token."""
+    schema = schemathesis.openapi.from_url(f"{server.url}/openapi.json")
+    operations = [result.ok() for result in schema.get_all_operations()]
+    assert len(operations) >= 8
+    for operation in operations:
+
+        @given(case=operation.as_strategy())
+        @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        def check(case: Any) -> None:
+            case.call_and_validate(base_url=server.url, headers=AUTH, checks=[not_a_server_error])
+
+        check()
