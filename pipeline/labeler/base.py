@@ -54,4 +54,5 @@ def make_labeler(name: str, options: dict[str, Any] | None = None) -> Labeler:
 
 def _load_builtins() -> None:
     """Import the modules that register the built-in labelers."""
+    import pipeline.labeler.caesar
     import pipeline.labeler.nn  # noqa: F401
