@@ -1,0 +1,382 @@
+"""DCRM, dual-cue guided re-matching (paper eqs. score, sem_score, ar; METHOD.md "DCRM").
+
+For every source voxel, the K nearest target voxels in (teacher) feature space form its candidate set S_i;
+each candidate is scored by c = s_geo * s_sem, the best one is kept (reselection instead of rejection), and a
+similarity threshold gives C_hat. The average rank AR of the kept candidates in their feature-space lists
+diagnoses how discriminative the feature space is. Both directions (P -> Q and Q -> P) are run.
+
+The per-cloud cues (geometric saliency rho, class probabilities with their entropies, unit semantic
+embeddings) depend on the geometry and the segmenter only, so they are computed once per cloud
+(``cloud_cues``) and reused across SATR's EM iterations, which re-run DCRM with new features.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+from pipeline.labeler.inputs import CloudInput, PairInput
+from pipeline.labeler.knn import DEFAULT_CHUNK, feature_topk
+
+LOG_EPS = 1e-12  # floor inside logarithms of probabilities
+
+
+class DcrmConfig(BaseModel):
+    """DCRM settings; K and k from the paper's supplement, the threshold is ours (the paper gives no value)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    k_candidates: int = Field(5, ge=1, description="K: feature-space nearest neighbours per source voxel")
+    saliency_neighbours: int = Field(48, ge=3, description="k: spatial neighbours (the voxel itself included) of rho")
+    similarity_threshold: float = Field(
+        0.0,
+        ge=-1.0,
+        le=1.0,
+        description="C_hat keeps a reselected pair when the cosine similarity of its two feature vectors is at "
+        "least this. The paper: 'applying similarity thresholds [EYOC, INTEGER], we obtain the refined set', "
+        "citing the feature-similarity filters of those works, so it acts on feature similarity, not on c. The "
+        "value is ours: 0 drops only anti-correlated matches, so reselection never starves the pose search",
+    )
+    use_geometric: bool = Field(True, description="use s_geo = rho(p) rho(q); off: the factor is 1 (ablation)")
+    use_semantic: bool = Field(True, description="use s_sem; off, or a cloud without F_sem: the factor is 1")
+    chunk: int = Field(DEFAULT_CHUNK, ge=1, description="query rows per similarity matmul and scoring block")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# per-voxel and per-pair cues (pure functions)
+
+
+def geometric_saliency(positions: torch.Tensor, k: int) -> torch.Tensor:
+    """rho = lambda1 / (lambda1 + lambda2 + lambda3), the smallest-eigenvalue share of the local covariance.
+
+    positions (M, 3) -> (M,) float32 in [0, 1/3] on positions' device: ~0 on planes, larger on edges and corners.
+    The neighbourhood is the k nearest points (cKDTree, the point itself included; all M when M < k); the
+    covariance and its eigenvalues are taken in float64. A degenerate neighbourhood (all points equal) gives 0.
+    """
+    num_points = len(positions)
+    if num_points == 0:
+        return positions.new_zeros(0)
+    k = min(k, num_points)
+    points = positions.detach().cpu().double().numpy()
+    _, neighbours = cKDTree(points).query(points, k=k, workers=-1)
+    neighbours = torch.from_numpy(np.asarray(neighbours, dtype=np.int64).reshape(num_points, k))
+    local = torch.from_numpy(points)[neighbours]  # (M, k, 3)
+    centred = local - local.mean(dim=1, keepdim=True)
+    covariance = torch.einsum("mki,mkj->mij", centred, centred) / k  # (M, 3, 3)
+    eigenvalues = torch.linalg.eigvalsh(covariance).clamp_min(0.0)  # (M, 3) ascending
+    total = eigenvalues.sum(dim=1)
+    rho = torch.where(total > 0, eigenvalues[:, 0] / total.clamp_min(1e-300), torch.zeros_like(total))
+    return rho.float().to(positions.device)
+
+
+def entropy(probabilities: torch.Tensor) -> torch.Tensor:
+    """H(z) = -sum z log z in nats; probabilities (..., C) -> (...)."""
+    return -(probabilities * probabilities.clamp_min(LOG_EPS).log()).sum(dim=-1)
+
+
+def jensen_shannon(prob_p: torch.Tensor, prob_q: torch.Tensor) -> torch.Tensor:
+    """JSD(p, q) = (KL(p || m) + KL(q || m)) / 2 with m = (p + q) / 2, in nats (0..log 2); (S, C) -> (S,)."""
+    mixture = (prob_p + prob_q) / 2
+    log_mixture = mixture.clamp_min(LOG_EPS).log()
+    kl_p = (prob_p * (prob_p.clamp_min(LOG_EPS).log() - log_mixture)).sum(dim=-1)
+    kl_q = (prob_q * (prob_q.clamp_min(LOG_EPS).log() - log_mixture)).sum(dim=-1)
+    return ((kl_p + kl_q) / 2).clamp_min(0.0)
+
+
+def semantic_score(
+    prob_p: torch.Tensor,
+    prob_q: torch.Tensor,
+    emb_p: torch.Tensor | None = None,
+    emb_q: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """s_sem = w_e * exp(-w_c * JSD(z_p, z_q)) of aligned rows (eq. sem_score).
+
+    prob_p, prob_q (S, C) softmax probabilities; emb_p, emb_q (S, d_sem) embeddings (any scale) -> (S,) in [0, 1].
+    w_c = (H(z_p) + H(z_q)) / (2 log C) weighs the divergence up for uncertain predictions; w_e =
+    (1 + cos(emb_p, emb_q)) / 2 (1 without embeddings). With C = 1 the divergence is 0 and w_c is taken as 0.
+    """
+    cosine = None
+    if emb_p is not None and emb_q is not None:
+        cosine = F.cosine_similarity(emb_p, emb_q, dim=-1, eps=1e-8)
+    return _semantic_factor(prob_p, prob_q, entropy(prob_p), entropy(prob_q), cosine)
+
+
+def _semantic_factor(
+    prob_p: torch.Tensor,
+    prob_q: torch.Tensor,
+    entropy_p: torch.Tensor,
+    entropy_q: torch.Tensor,
+    cosine: torch.Tensor | None,
+) -> torch.Tensor:
+    """s_sem from the probabilities (S, C), their entropies (S,) and the embedding cosines (S,) or None."""
+    num_classes = prob_p.shape[-1]
+    divergence = jensen_shannon(prob_p, prob_q)
+    if num_classes > 1:
+        confidence_weight = (entropy_p + entropy_q) / (2 * math.log(num_classes))
+    else:
+        confidence_weight = torch.zeros_like(divergence)
+    score = torch.exp(-confidence_weight * divergence)
+    return score if cosine is None else score * (1 + cosine) / 2
+
+
+@dataclass(frozen=True, eq=False)
+class CloudCues:
+    """What DCRM needs of one cloud besides its features; computed once per cloud by ``cloud_cues``."""
+
+    saliency: torch.Tensor | None  # (M,) float32 rho; None when the geometric cue is off
+    probabilities: torch.Tensor | None  # (M, C) float32 softmax of F_sem; None without semantics / cue off
+    embeddings: torch.Tensor | None  # (M, d_sem) float32 unit F_sem embeddings; None likewise
+    entropies: torch.Tensor | None = None  # (M,) float32 H(z); computed from probabilities when None
+
+    @property
+    def has_semantics(self) -> bool:
+        return self.probabilities is not None
+
+
+def cloud_cues(cloud: CloudInput, config: DcrmConfig) -> CloudCues:
+    """Saliency of ``cloud.positions`` and its semantic outputs, as the config's switches ask."""
+    saliency = geometric_saliency(cloud.positions, config.saliency_neighbours) if config.use_geometric else None
+    probabilities = embeddings = None
+    if config.use_semantic and cloud.has_semantics:
+        assert cloud.sem_probabilities is not None and cloud.sem_embeddings is not None
+        probabilities = cloud.sem_probabilities.float()
+        embeddings = F.normalize(cloud.sem_embeddings.float(), dim=1, eps=1e-8)
+    entropies = None if probabilities is None else entropy(probabilities)
+    return CloudCues(saliency=saliency, probabilities=probabilities, embeddings=embeddings, entropies=entropies)
+
+
+@dataclass(frozen=True, eq=False)
+class PairCues:
+    """The cues of a source and a target cloud; ``score`` gives c for any (source row, target row) pairs."""
+
+    source: CloudCues
+    target: CloudCues
+
+    def reversed(self) -> PairCues:
+        """The cues of the Q -> P direction."""
+        return PairCues(source=self.target, target=self.source)
+
+    def score(self, src_rows: torch.Tensor, tgt_rows: torch.Tensor) -> torch.Tensor:
+        """c = s_geo * s_sem of pairs (src_rows (S,), tgt_rows (S,) int64) -> (S,) float32 (eq. score)."""
+        return pair_score(self.source, self.target, src_rows, tgt_rows)
+
+
+def pair_cues(pair: PairInput, config: DcrmConfig) -> PairCues:
+    return PairCues(source=cloud_cues(pair.source, config), target=cloud_cues(pair.target, config))
+
+
+def pair_score(
+    source: CloudCues, target: CloudCues, src_rows: torch.Tensor, tgt_rows: torch.Tensor, chunk: int = 1 << 16
+) -> torch.Tensor:
+    """c = s_geo * s_sem of the pairs (src_rows[i], tgt_rows[i]); (S,) int64 each -> (S,) float32.
+
+    s_geo = rho(p) rho(q); s_sem as in ``semantic_score``. A cue missing on either side contributes a factor 1,
+    so with both cues off every pair scores 1. Pairs are scored in blocks of ``chunk`` (memory: chunk x d_sem).
+    ``CloudCues.embeddings`` must be unit rows (``cloud_cues`` makes them so).
+    """
+    score = torch.ones(len(src_rows), dtype=torch.float32, device=src_rows.device)
+    if source.saliency is not None and target.saliency is not None:
+        score = score * source.saliency[src_rows] * target.saliency[tgt_rows]
+    if source.probabilities is not None and target.probabilities is not None:
+        entropy_src = source.entropies if source.entropies is not None else entropy(source.probabilities)
+        entropy_tgt = target.entropies if target.entropies is not None else entropy(target.probabilities)
+        semantic = torch.empty_like(score)
+        for first in range(0, len(src_rows), chunk):
+            rows_p, rows_q = src_rows[first : first + chunk], tgt_rows[first : first + chunk]
+            cosine = None
+            if source.embeddings is not None and target.embeddings is not None:
+                # unit embeddings: the cosine is a row-wise dot product
+                cosine = (source.embeddings[rows_p] * target.embeddings[rows_q]).sum(dim=1)
+            semantic[first : first + chunk] = _semantic_factor(
+                source.probabilities[rows_p],
+                target.probabilities[rows_q],
+                entropy_src[rows_p],
+                entropy_tgt[rows_q],
+                cosine,
+            )
+        score = score * semantic
+    return score
+
+
+def candidate_scores(source: CloudCues, target: CloudCues, candidates: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
+    """c of every query row i against its candidates: candidates (M, K) int64 target rows -> (M, K) float32.
+
+    The same values as ``pair_score`` on the flattened pairs, without repeating the query rows (each query's
+    embedding is gathered once); ``chunk`` queries at a time (memory: chunk x K x d_sem).
+    """
+    num_queries, k = candidates.shape
+    score = torch.ones((num_queries, k), dtype=torch.float32, device=candidates.device)
+    if source.saliency is not None and target.saliency is not None:
+        score = score * source.saliency[:, None] * target.saliency[candidates]
+    if source.probabilities is not None and target.probabilities is not None:
+        entropy_src = source.entropies if source.entropies is not None else entropy(source.probabilities)
+        entropy_tgt = target.entropies if target.entropies is not None else entropy(target.probabilities)
+        for first in range(0, num_queries, chunk):
+            rows = slice(first, first + chunk)
+            block = candidates[rows]  # (B, K)
+            cosine = None
+            if source.embeddings is not None and target.embeddings is not None:
+                cosine = torch.einsum("bd,bkd->bk", source.embeddings[rows], target.embeddings[block])
+            prob_p = source.probabilities[rows][:, None, :].expand(-1, k, -1)
+            score[rows] = score[rows] * _semantic_factor(
+                prob_p,
+                target.probabilities[block],
+                entropy_src[rows][:, None].expand(-1, k),
+                entropy_tgt[block],
+                cosine,
+            )
+    return score
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# reselection
+
+
+@dataclass(frozen=True, eq=False)
+class DcrmMatches:
+    """C_hat of one direction with its candidate sets S_hat. "src" is the direction's query cloud: for the
+    backward (Q -> P) direction src_rows index the target cloud Q and tgt_rows the source cloud P."""
+
+    src_rows: torch.Tensor  # (S,) int64 query rows kept in C_hat
+    tgt_rows: torch.Tensor  # (S,) int64 the reselected match of each
+    ranks: torch.Tensor  # (S,) int64 1..K, the match's place in the query's feature-space list
+    scores: torch.Tensor  # (S,) float32 c of the match
+    similarities: torch.Tensor  # (S,) float32 feature cosine of the match
+    candidates: torch.Tensor  # (S, K) int64 feature-space top-K of each query, most similar first
+    candidate_scores: torch.Tensor  # (S, K) float32 c of every candidate
+    num_queries: int  # query voxels before the threshold (|S_i| sets built)
+
+    @property
+    def num_matches(self) -> int:
+        return len(self.src_rows)
+
+    @property
+    def average_rank(self) -> float:
+        """AR of this direction (eq. ar); NaN when C_hat is empty."""
+        return float(self.ranks.double().mean()) if self.num_matches else float("nan")
+
+
+@dataclass(frozen=True, eq=False)
+class DcrmResult:
+    forward: DcrmMatches  # P -> Q: src_rows index the source cloud
+    backward: DcrmMatches  # Q -> P: src_rows index the target cloud
+    average_rank: float  # AR over the pairs of both directions together; NaN when both are empty
+
+    def proposals(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """C_tilde as (source rows, target rows, c), both directions united, a pair found twice kept once."""
+        src = torch.cat([self.forward.src_rows, self.backward.tgt_rows])
+        tgt = torch.cat([self.forward.tgt_rows, self.backward.src_rows])
+        score = torch.cat([self.forward.scores, self.backward.scores])
+        key = src * (int(tgt.max()) + 1 if len(tgt) else 1) + tgt
+        _, inverse = torch.unique(key, return_inverse=True)
+        first = torch.full((int(inverse.max()) + 1 if len(inverse) else 0,), len(key), device=key.device)
+        first = first.scatter_reduce(0, inverse, torch.arange(len(key), device=key.device), reduce="amin")
+        return src[first], tgt[first], score[first]
+
+
+def reselect(features_src: torch.Tensor, features_tgt: torch.Tensor, cues: PairCues, config: DcrmConfig) -> DcrmMatches:
+    """One direction of DCRM: top-K candidates by feature similarity, the best by c, then the threshold.
+
+    features_src (M, d), features_tgt (N, d), L2-normalised (cosine = dot product). Ties in c keep the
+    candidate most similar in feature space, so with both cues off this is the feature nearest neighbour.
+    """
+    k = min(config.k_candidates, len(features_tgt))
+    similarities, candidates = feature_topk(features_src, features_tgt, k, chunk=config.chunk)  # (M, K)
+    num_queries = len(features_src)
+    query_rows = torch.arange(num_queries, device=candidates.device)
+    scores = candidate_scores(cues.source, cues.target, candidates, chunk=config.chunk)  # c of all M x K pairs
+    best = torch.argmax(scores, dim=1)  # the first maximum: the most similar among equal scores
+    chosen_similarity = similarities.gather(1, best[:, None])[:, 0]
+    keep = torch.nonzero(chosen_similarity >= config.similarity_threshold).flatten()
+    return DcrmMatches(
+        src_rows=query_rows[keep],
+        tgt_rows=candidates[keep, best[keep]],
+        ranks=best[keep] + 1,
+        scores=scores[keep, best[keep]],
+        similarities=chosen_similarity[keep],
+        candidates=candidates[keep],
+        candidate_scores=scores[keep],
+        num_queries=num_queries,
+    )
+
+
+def run_dcrm(features_src: torch.Tensor, features_tgt: torch.Tensor, cues: PairCues, config: DcrmConfig) -> DcrmResult:
+    """DCRM in both directions on the given features (teacher or refined, L2-normalised), cues precomputed."""
+    with torch.no_grad():
+        forward = reselect(features_src, features_tgt, cues, config)
+        backward = reselect(features_tgt, features_src, cues.reversed(), config)
+    return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
+
+
+def dcrm(pair: PairInput, config: DcrmConfig, cues: PairCues | None = None) -> DcrmResult:
+    """DCRM on the teacher's features of ``pair``; pass ``cues`` to reuse saliency and semantics."""
+    return run_dcrm(pair.source.features, pair.target.features, cues or pair_cues(pair, config), config)
+
+
+def average_rank(matches: list[DcrmMatches]) -> float:
+    """AR (eq. ar) over all selected pairs of the given directions / pairs together; NaN when none."""
+    ranks = [m.ranks for m in matches if m.num_matches]
+    return float(torch.cat(ranks).double().mean()) if ranks else float("nan")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# monitoring against ground truth (never used for labeling)
+
+
+def ground_truth_hits(
+    matches: DcrmMatches,
+    positions_src: torch.Tensor,
+    positions_tgt: torch.Tensor,
+    T_tgt_src: np.ndarray | torch.Tensor,
+    radius_m: float = 0.3,
+) -> torch.Tensor:
+    """(S, K) bool: candidate k of kept query i lies within ``radius_m`` of T_tgt_src applied to the query.
+
+    positions_src (M, 3) of the direction's query cloud, positions_tgt (N, 3) of its candidate cloud, T_tgt_src
+    (4, 4) the ground-truth pose from the query frame to the candidate frame (for ``DcrmResult.backward`` pass
+    the inverse of T_target_source). Default radius 0.3 m: the supplement's rho_K statistic.
+    """
+    T = torch.as_tensor(T_tgt_src, dtype=torch.float64, device=positions_src.device)
+    query = positions_src[matches.src_rows].double() @ T[:3, :3].T + T[:3, 3]  # (S, 3) in the target frame
+    candidate_positions = positions_tgt[matches.candidates].double()  # (S, K, 3)
+    return (candidate_positions - query[:, None, :]).norm(dim=2) <= radius_m
+
+
+def inlier_ratio(
+    matches: DcrmMatches,
+    positions_src: torch.Tensor,
+    positions_tgt: torch.Tensor,
+    T_tgt_src: np.ndarray | torch.Tensor,
+    radius_m: float = 0.3,
+) -> float:
+    """Share of C_hat whose reselected match lies within ``radius_m`` of the true position; NaN when empty."""
+    if not matches.num_matches:
+        return float("nan")
+    hits = ground_truth_hits(matches, positions_src, positions_tgt, T_tgt_src, radius_m)
+    chosen = hits.gather(1, (matches.ranks - 1)[:, None])[:, 0]
+    return float(chosen.double().mean())
+
+
+def average_rank_gt(
+    matches: DcrmMatches,
+    positions_src: torch.Tensor,
+    positions_tgt: torch.Tensor,
+    T_tgt_src: np.ndarray | torch.Tensor,
+    radius_m: float = 0.3,
+) -> float:
+    """AR_gt: the mean rank (1..K) of the first ground-truth inlier in each candidate list, over the pairs of
+    C_hat whose candidate set holds one (the paper's "AR restricted to correspondences whose ground-truth
+    inliers appear within the candidate set"); NaN when none does. Monitoring only: it takes the GT pose."""
+    if not matches.num_matches:
+        return float("nan")
+    hits = ground_truth_hits(matches, positions_src, positions_tgt, T_tgt_src, radius_m)
+    has_hit = hits.any(dim=1)
+    if not bool(has_hit.any()):
+        return float("nan")
+    first_hit = torch.argmax(hits[has_hit].to(torch.int8), dim=1) + 1  # first True along K
+    return float(first_hit.double().mean())

@@ -1,0 +1,447 @@
+"""SATR, semantic-aware teacher refining (SGLM stage 1; paper eqs. high, recon_loss, low, rerank, explore,
+full_loss and Algorithm 1; METHOD.md "SGLM stage 1: SATR").
+
+A small adapter (about 0.07 M parameters at d_geo 32, d_sem 512) is built fresh for every batch of pairs,
+trained on that batch alone in an EM loop around DCRM, used, and thrown away:
+
+- E-step: DCRM on the current refined features (module frozen, no gradient) gives C_hat and its candidate sets.
+- M-step: a few SGD steps on L_SATR = R_P + R_Q + L_rerank + L_rec with C_hat held fixed.
+- Stop when the batch's AR changes by less than ``ar_tolerance`` or after ``max_iterations`` M-steps; the last
+  E-step (on the final features) is the final DCRM pass, the proposals C_tilde.
+
+Choices the paper leaves open are fields of ``SatrConfig`` or are stated in the docstrings below.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+
+from pipeline.fcgf import BasicBlockBN, HardestContrastiveConfig
+from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, DcrmResult, PairCues, average_rank, pair_cues, run_dcrm
+from pipeline.labeler.inputs import CloudInput, PairInput
+from pipeline.sparse import CoordinateManager, SparseTensor
+
+
+class SatrConfig(BaseModel):
+    """SATR settings: tau, gamma, lr, the iteration limit and the AR tolerance from the paper's supplement; eps,
+    the widths, the steps per M-step and the optimiser details are ours."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    enabled: bool = Field(True, description="off: DCRM on the teacher's features, 0 iterations ('w/o SATR')")
+    use_residual_extractor: bool = Field(
+        True, description="Phi_g and L_rec; off: h_g = 0, the refiner sees F_geo only ('SATR w/o Phi_g')"
+    )
+    use_volume_regulariser: bool = Field(True, description="R_P + R_Q in the loss; off: 'SATR w/o R'")
+    loss: Literal["rerank", "reg"] = Field(
+        "rerank",
+        description="'rerank': L_rerank on the candidate sets; 'reg': FCGF's hardest-contrastive loss on the pairs "
+        "of C_hat instead ('L_rerank replaced by L_reg')",
+    )
+    tau: float = Field(0.7, gt=0, description="temperature of L_rerank")
+    gamma: float = Field(0.001, ge=0, description="weight of the volume regulariser R")
+    eps: float = Field(
+        0.1,
+        gt=0,
+        description="epsilon of R = -gamma/2 logdet(I + Gamma / eps^2) (ours; the paper gives none). 0.1 is the "
+        "eps^2 = 0.01 of MCR^2's public code; on unit features Gamma's eigenvalues are ~1/d, so Gamma / eps^2 ~ 3",
+    )
+    lr: float = Field(0.1, gt=0, description="peak SGD learning rate of the OneCycle schedule")
+    momentum: float = Field(0.9, ge=0, lt=1, description="SGD momentum (ours; FCGF's 0.9), cycled by OneCycle")
+    steps_per_iteration: int = Field(10, ge=1, description="SGD steps per M-step (ours)")
+    max_iterations: int = Field(5, ge=1, description="most M-steps (EM iterations) per batch")
+    ar_tolerance: float = Field(0.005, ge=0, description="stop when the batch AR changes by less than this")
+    residual_channels: int = Field(24, ge=1, description="width of Phi_g's shared latent space and ResBlock (ours)")
+    refiner_hidden: int = Field(128, ge=1, description="hidden width of f_omega's two-layer MLP (ours)")
+    bn_momentum: float = Field(0.05, gt=0, le=1, description="BatchNorm momentum of the ResBlock (FCGF's)")
+    contrastive: HardestContrastiveConfig = Field(
+        default_factory=HardestContrastiveConfig, description="settings of the 'reg' loss"
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the adapter
+
+
+@dataclass(frozen=True, eq=False)
+class SatrOutput:
+    """The adapter's outputs on the voxels of all clouds of a batch, stacked."""
+
+    refined: torch.Tensor  # (N, d_geo) F_geo_refined = h_r + f_omega(h_r), not re-normalised (eq. low)
+    reconstruction: torch.Tensor | None  # (N, d_sem) f_phi(F_geo + sg(tanh(alpha)) h_g); None without Phi_g
+
+
+class SatrModule(nn.Module):
+    """Residual extractor Phi_g (eq. high), reconstruction head f_phi (eq. recon_loss), refiner Phi_r (eq. low).
+
+    h_g = f_psi(F_sem W_sem - F_geo W_geo) W_out, f_psi one FCGF BasicBlock (two k3 sparse convs + BN, identity
+    residual) on the voxel grid; h_r = F_geo + tanh(alpha) sg(h_g); F_refined = h_r + f_omega(h_r), f_omega =
+    Linear-ReLU-Linear. alpha and f_omega's last layer start at zero, so the first pass returns F_geo exactly.
+    The stop-gradients make L_rec train Phi_g and f_phi only, and the refiner losses train alpha and f_omega only.
+    W_sem, W_geo, W_out have no bias (the paper writes them as matrices); f_phi is an affine map d_geo -> d_sem.
+    """
+
+    def __init__(self, d_geo: int, d_sem: int | None, config: SatrConfig) -> None:
+        super().__init__()
+        self.d_geo = d_geo
+        self.has_residual = config.use_residual_extractor
+        if self.has_residual:
+            if d_sem is None:
+                raise ValueError("the residual extractor needs F_sem (d_sem); set use_residual_extractor=False")
+            width = config.residual_channels
+            self.w_sem = nn.Linear(d_sem, width, bias=False)
+            self.w_geo = nn.Linear(d_geo, width, bias=False)
+            self.f_psi = BasicBlockBN(width, config.bn_momentum)
+            self.w_out = nn.Linear(width, d_geo, bias=False)
+            self.f_phi = nn.Linear(d_geo, d_sem)
+            self.alpha = nn.Parameter(torch.zeros(()))
+        self.omega_hidden = nn.Linear(d_geo, config.refiner_hidden)
+        self.omega_out = nn.Linear(config.refiner_hidden, d_geo)
+        with torch.no_grad():  # zero-init: the first pass is the identity
+            self.omega_out.weight.zero_()
+            self.omega_out.bias.zero_()
+
+    def forward(
+        self, features_geo: torch.Tensor, features_sem: torch.Tensor | None, manager: CoordinateManager | None
+    ) -> SatrOutput:
+        """features_geo (N, d_geo), features_sem (N, d_sem) on the voxels of ``manager.coords(1)`` (N, 4)."""
+        refined_input = features_geo
+        reconstruction = None
+        if self.has_residual:
+            if features_sem is None or manager is None:
+                raise ValueError("the residual extractor needs features_sem and the voxel coordinates")
+            latent = self.w_sem(features_sem) - self.w_geo(features_geo)  # shared latent space (N, width)
+            h_g = self.w_out(self.f_psi(SparseTensor(latent, 1, manager)).features)  # (N, d_geo)
+            gate = torch.tanh(self.alpha)
+            reconstruction = self.f_phi(features_geo + gate.detach() * h_g)
+            refined_input = features_geo + gate * h_g.detach()  # h_r
+        refined = refined_input + self.omega_out(torch.relu(self.omega_hidden(refined_input)))
+        return SatrOutput(refined=refined, reconstruction=reconstruction)
+
+
+def num_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def build_module(d_geo: int, d_sem: int | None, config: SatrConfig, generator: torch.Generator) -> SatrModule:
+    """A freshly initialised adapter on the CPU: PyTorch's default initialisation drawn from a seed taken from
+    ``generator``, with the global RNG left as it was (so equal generators give equal modules)."""
+    seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return SatrModule(d_geo, d_sem, config)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# losses (all on unit refined features: s is the cosine, as the paper says)
+
+
+def rerank_loss(refined_src: torch.Tensor, refined_tgt: torch.Tensor, matches: DcrmMatches, tau: float) -> torch.Tensor:
+    """L_rerank of one direction (eq. rerank): mean over C_hat of log(1 + sum_{k != j} exp((s_k - s_j) / tau)).
+
+    refined_src (M, d), refined_tgt (N, d) unit features; ``matches`` fixes each query's candidates and its
+    selected candidate j. The sum includes k = j as exp(0) = 1, so the term is logsumexp_k(s_k/tau) - s_j/tau.
+    """
+    if not matches.num_matches:
+        return refined_src.sum() * 0.0
+    anchors = refined_src[matches.src_rows]  # (S, d)
+    similarity = torch.einsum("sd,skd->sk", anchors, refined_tgt[matches.candidates]) / tau  # (S, K)
+    selected = similarity.gather(1, (matches.ranks - 1)[:, None])[:, 0]
+    return (torch.logsumexp(similarity, dim=1) - selected).mean()
+
+
+def volume_regulariser(refined: torch.Tensor, gamma: float, eps: float) -> torch.Tensor:
+    """R = -gamma/2 logdet(I + Gamma / eps^2) (eq. explore), Gamma (d, d) the covariance of the cloud's unit
+    refined features (M, d) (centred, divided by M)."""
+    centred = refined - refined.mean(dim=0, keepdim=True)
+    covariance = centred.T @ centred / max(len(refined), 1)
+    identity = torch.eye(covariance.shape[0], dtype=covariance.dtype, device=covariance.device)
+    return -gamma / 2 * torch.logdet(identity + covariance / eps**2)
+
+
+def reconstruction_loss(features_sem: torch.Tensor, reconstruction: torch.Tensor) -> torch.Tensor:
+    """L_rec of one cloud (eq. recon_loss): ||F_sem - f_phi(...)||^2, the squared norm summed over channels and
+    averaged over voxels (ours: the paper's norm does not say how it is normalised)."""
+    return (features_sem - reconstruction).square().sum(dim=1).mean()
+
+
+def pseudo_contrastive_loss(
+    refined_src: torch.Tensor,
+    refined_tgt: torch.Tensor,
+    positions_src: torch.Tensor,
+    positions_tgt: torch.Tensor,
+    pairs: torch.Tensor,
+    config: HardestContrastiveConfig,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """The 'L_reg' ablation: FCGF's hardest-contrastive loss with the pairs of C_hat as positives.
+
+    pairs (P, 2) int64 (source row, target row). FCGF masks the negatives of an anchor by distance to the anchor
+    mapped into the other frame, which needs the pose; with pseudo-labels only, the anchor's match stands in for
+    it: a source anchor's negatives are the pool voxels of the target farther than ``positive_radius_m`` from its
+    match, and likewise the other way. Positive: mean relu(||f_p - f_q||^2 - m_pos); negative: the mean over both
+    directions of mean relu(m_neg - d_min)^2, as ``pipeline.fcgf.hardest_contrastive_loss``.
+    """
+    if not len(pairs):
+        return (refined_src.sum() + refined_tgt.sum()) * 0.0
+    device = refined_src.device
+    pairs = pairs[torch.randperm(len(pairs), generator=generator)[: config.num_positive_pairs].to(device)]
+    pool_src = torch.randperm(len(refined_src), generator=generator)[: config.pool_size].to(device)
+    pool_tgt = torch.randperm(len(refined_tgt), generator=generator)[: config.pool_size].to(device)
+    rows_src, rows_tgt = pairs[:, 0], pairs[:, 1]
+    f_src, f_tgt = refined_src[rows_src], refined_tgt[rows_tgt]
+    positive = F.relu((f_src - f_tgt).square().sum(dim=1) - config.positive_margin).mean()
+    # a source anchor against the target pool, masked around its match; then the other way
+    negative_src = _hardest_negative(
+        f_src, refined_tgt[pool_tgt], positions_tgt[rows_tgt], positions_tgt[pool_tgt], config
+    )
+    negative_tgt = _hardest_negative(
+        f_tgt, refined_src[pool_src], positions_src[rows_src], positions_src[pool_src], config
+    )
+    return positive + (negative_src + negative_tgt) / 2
+
+
+def _hardest_negative(
+    anchors: torch.Tensor,
+    pool: torch.Tensor,
+    match_positions: torch.Tensor,
+    pool_positions: torch.Tensor,
+    config: HardestContrastiveConfig,
+) -> torch.Tensor:
+    squared = anchors.square().sum(1)[:, None] + pool.square().sum(1)[None, :] - 2 * anchors @ pool.T
+    distances = torch.sqrt(squared.clamp_min(0) + 1e-7)  # (S, Q), finite gradient at 0 as FCGF's pdist
+    near = torch.cdist(match_positions.double(), pool_positions.double()) <= config.positive_radius_m
+    hardest = distances.masked_fill(near, float("inf")).min(dim=1).values
+    valid = torch.isfinite(hardest)
+    if not bool(valid.any()):
+        return anchors.sum() * 0.0
+    return F.relu(config.negative_margin - hardest[valid]).square().mean()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the batch-specific EM optimisation (Algorithm 1)
+
+
+@dataclass(frozen=True, eq=False)
+class SatrPairResult:
+    """One pair after SATR."""
+
+    features_src: torch.Tensor  # (M, d_geo) refined source features, L2-normalised
+    features_tgt: torch.Tensor  # (N, d_geo) refined target features, L2-normalised
+    dcrm: DcrmResult  # the final DCRM pass on the refined features: the proposals C_tilde
+    ar_before: float  # AR of DCRM on the teacher's features
+    ar_after: float  # AR of the final pass (== ar_before when SATR is off)
+
+
+@dataclass(frozen=True, eq=False)
+class SatrResult:
+    """A batch after SATR; the adapter itself is not kept."""
+
+    pairs: tuple[SatrPairResult, ...]
+    iterations: int  # M-steps run (0 when SATR is off)
+    converged: bool  # the AR change fell under ar_tolerance before max_iterations
+    ar_history: tuple[float, ...]  # the batch AR at every E-step, teacher first
+    losses: tuple[float, ...]  # L_SATR at the last SGD step of every M-step
+    timings: tuple[tuple[str, float], ...]  # ("satr_e_step" | "satr_m_step", seconds) in the order they ran
+    num_parameters: int  # trainable parameters of the adapter (0 when SATR is off)
+
+    def seconds(self, stage: str) -> float:
+        return sum(s for name, s in self.timings if name == stage)
+
+
+def refine_batch(
+    batch: Sequence[PairInput],
+    config: SatrConfig,
+    dcrm_config: DcrmConfig,
+    generator: torch.Generator,
+    cues: Sequence[PairCues] | None = None,
+) -> SatrResult:
+    """Algorithm 1 on a batch of pairs: one fresh adapter, trained jointly on every pair, then discarded.
+
+    ``generator`` (a CPU torch.Generator) seeds the adapter and the 'reg' loss's sampling: equal generator states
+    give equal results. ``cues`` (one per pair, from ``dcrm.pair_cues``) avoid recomputing saliency. Choices:
+    the first E-step runs on the teacher's features themselves (the zero-initialised adapter returns them exactly);
+    refined features are L2-normalised before DCRM, the losses and the result, since the paper's s is a cosine
+    and the teacher's FCGF features are unit vectors; the loss of a batch is the mean over its pairs of
+    R_P + R_Q + L_rerank(P->Q) + L_rerank(Q->P) + L_rec^P + L_rec^Q; the BatchNorm of f_psi always uses the
+    statistics of the whole batch (the adapter only ever sees this batch); one OneCycle schedule spans
+    max_iterations x steps_per_iteration SGD steps (an early stop leaves it unfinished).
+    """
+    if not batch:
+        return SatrResult((), 0, True, (), (), (), 0)
+    pair_cue_list = list(cues) if cues is not None else [pair_cues(pair, dcrm_config) for pair in batch]
+    if len(pair_cue_list) != len(batch):
+        raise ValueError(f"cues must hold one entry per pair ({len(batch)}), got {len(pair_cue_list)}")
+    timings: list[tuple[str, float]] = []
+
+    # E-step 0 on the teacher's features
+    start = time.perf_counter()
+    teacher_results = [
+        run_dcrm(pair.source.features, pair.target.features, pair_cue, dcrm_config)
+        for pair, pair_cue in zip(batch, pair_cue_list, strict=True)
+    ]
+    timings.append(("satr_e_step", time.perf_counter() - start))
+    ar_teacher = [result.average_rank for result in teacher_results]
+    history = [_batch_rank(teacher_results)]
+    if not config.enabled:
+        pairs = tuple(
+            SatrPairResult(pair.source.features, pair.target.features, result, ar, ar)
+            for pair, result, ar in zip(batch, teacher_results, ar_teacher, strict=True)
+        )
+        return SatrResult(pairs, 0, False, tuple(history), (), tuple(timings), 0)
+
+    stacked = _stack(batch, config.use_residual_extractor)
+    module = build_module(stacked.d_geo, stacked.d_sem, config, generator).to(stacked.features_geo.device)
+    module.train()  # batch statistics in f_psi's BatchNorm, in the E-steps too
+    optimiser = torch.optim.SGD(module.parameters(), lr=config.lr, momentum=config.momentum)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(
+        optimiser, max_lr=config.lr, total_steps=config.max_iterations * config.steps_per_iteration
+    )
+    results, refined = teacher_results, [(pair.source.features, pair.target.features) for pair in batch]
+    losses: list[float] = []
+    iterations, converged = 0, False
+    while iterations < config.max_iterations:
+        # M-step: C_hat and the candidate sets fixed
+        start = time.perf_counter()
+        for _ in range(config.steps_per_iteration):
+            optimiser.zero_grad(set_to_none=True)
+            loss = _satr_loss(module, stacked, batch, results, config, generator)
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+        losses.append(float(loss.detach()))
+        iterations += 1
+        timings.append(("satr_m_step", time.perf_counter() - start))
+        # E-step: DCRM on the refined features, the adapter frozen
+        start = time.perf_counter()
+        with torch.no_grad():
+            refined = _split(
+                F.normalize(module(stacked.features_geo, stacked.features_sem, stacked.manager).refined), stacked
+            )
+        results = [
+            run_dcrm(features_src, features_tgt, pair_cue, dcrm_config)
+            for (features_src, features_tgt), pair_cue in zip(refined, pair_cue_list, strict=True)
+        ]
+        timings.append(("satr_e_step", time.perf_counter() - start))
+        history.append(_batch_rank(results))
+        if _settled(history[-2], history[-1], config.ar_tolerance):
+            converged = True
+            break
+    pairs = tuple(
+        SatrPairResult(features_src, features_tgt, result, ar, result.average_rank)
+        for (features_src, features_tgt), result, ar in zip(refined, results, ar_teacher, strict=True)
+    )
+    return SatrResult(
+        pairs, iterations, converged, tuple(history), tuple(losses), tuple(timings), num_parameters(module)
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Stacked:
+    """All clouds of a batch stacked in the order (source 0, target 0, source 1, ...)."""
+
+    features_geo: torch.Tensor  # (N, d_geo) teacher features
+    features_sem: torch.Tensor | None  # (N, d_sem)
+    manager: CoordinateManager | None  # voxels of all clouds, batch column = cloud number
+    offsets: tuple[int, ...]  # first row of every cloud, then N
+    positions: tuple[torch.Tensor, ...]  # (M_c, 3) per cloud
+
+    @property
+    def d_geo(self) -> int:
+        return int(self.features_geo.shape[1])
+
+    @property
+    def d_sem(self) -> int | None:
+        return None if self.features_sem is None else int(self.features_sem.shape[1])
+
+
+def _stack(batch: Sequence[PairInput], needs_semantics: bool) -> _Stacked:
+    clouds: list[CloudInput] = [cloud for pair in batch for cloud in (pair.source, pair.target)]
+    offsets = [0]
+    for cloud in clouds:
+        offsets.append(offsets[-1] + cloud.num_voxels)
+    features_geo = torch.cat([cloud.features for cloud in clouds])
+    features_sem, manager = None, None
+    if needs_semantics:
+        missing = [i for i, cloud in enumerate(clouds) if cloud.sem_embeddings is None]
+        if missing:
+            raise ValueError(
+                f"SATR's residual extractor needs F_sem, and clouds {missing} of the batch (source, target, ...) "
+                "have none; give the pairs semantics or set use_residual_extractor=False"
+            )
+        widths = sorted({int(cloud.sem_embeddings.shape[1]) for cloud in clouds if cloud.sem_embeddings is not None})
+        if len(widths) != 1:
+            raise ValueError(f"all clouds of a batch need one F_sem width, got {widths}")
+        features_sem = torch.cat([cloud.sem_embeddings for cloud in clouds if cloud.sem_embeddings is not None])
+        coords = torch.cat(
+            [
+                torch.cat([torch.full_like(cloud.voxel_coords[:, :1], index), cloud.voxel_coords[:, 1:]], dim=1)
+                for index, cloud in enumerate(clouds)
+            ]
+        )
+        manager = CoordinateManager(coords)
+    return _Stacked(features_geo, features_sem, manager, tuple(offsets), tuple(cloud.positions for cloud in clouds))
+
+
+def _split(features: torch.Tensor, stacked: _Stacked) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Stacked rows back to (source, target) per pair."""
+    rows = [features[a:b] for a, b in zip(stacked.offsets[:-1], stacked.offsets[1:], strict=True)]
+    return [(rows[2 * i], rows[2 * i + 1]) for i in range(len(rows) // 2)]
+
+
+def _satr_loss(
+    module: SatrModule,
+    stacked: _Stacked,
+    batch: Sequence[PairInput],
+    results: Sequence[DcrmResult],
+    config: SatrConfig,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """L_SATR (eq. full_loss) of the batch: the mean over pairs of R_P + R_Q + L_rerank + L_rec."""
+    output = module(stacked.features_geo, stacked.features_sem, stacked.manager)
+    unit = _split(F.normalize(output.refined, dim=1), stacked)
+    total = output.refined.new_zeros(())
+    for index, ((unit_src, unit_tgt), result) in enumerate(zip(unit, results, strict=True)):
+        if config.loss == "rerank":
+            total = total + rerank_loss(unit_src, unit_tgt, result.forward, config.tau)
+            total = total + rerank_loss(unit_tgt, unit_src, result.backward, config.tau)
+        else:
+            pairs = torch.cat(
+                [
+                    torch.stack([result.forward.src_rows, result.forward.tgt_rows], dim=1),
+                    torch.stack([result.backward.tgt_rows, result.backward.src_rows], dim=1),
+                ]
+            )
+            positions_src, positions_tgt = stacked.positions[2 * index], stacked.positions[2 * index + 1]
+            total = total + pseudo_contrastive_loss(
+                unit_src, unit_tgt, positions_src, positions_tgt, pairs, config.contrastive, generator
+            )
+        if config.use_volume_regulariser:
+            total = total + volume_regulariser(unit_src, config.gamma, config.eps)
+            total = total + volume_regulariser(unit_tgt, config.gamma, config.eps)
+    if output.reconstruction is not None and stacked.features_sem is not None:
+        # L_rec^P + L_rec^Q of every pair; the division below makes it a mean over pairs
+        rows = zip(stacked.offsets[:-1], stacked.offsets[1:], strict=True)
+        per_cloud = [reconstruction_loss(stacked.features_sem[a:b], output.reconstruction[a:b]) for a, b in rows]
+        total = total + torch.stack(per_cloud).sum()
+    return total / len(batch)
+
+
+def _batch_rank(results: Sequence[DcrmResult]) -> float:
+    """AR over every selected pair of the batch, both directions; NaN when C_hat is empty everywhere."""
+    return average_rank([m for result in results for m in (result.forward, result.backward)])
+
+
+def _settled(previous: float, current: float, tolerance: float) -> bool:
+    """The stopping rule |AR_t - AR_t-1| < tolerance; two empty C_hat (NaN) count as settled."""
+    if math.isnan(previous) or math.isnan(current):
+        return math.isnan(previous) and math.isnan(current)
+    return abs(current - previous) < tolerance

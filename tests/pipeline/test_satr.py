@@ -1,0 +1,276 @@
+"""SATR: the zero-initialised identity, the stop-gradient split, the losses against hand formulas, the EM loop
+lowering AR on a noisy teacher and leaving a good one alone, determinism and the ablation switches."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, average_rank_gt, dcrm, inlier_ratio
+from pipeline.labeler.inputs import PairInput
+from pipeline.labeler.satr import (
+    SatrConfig,
+    build_module,
+    num_parameters,
+    reconstruction_loss,
+    refine_batch,
+    rerank_loss,
+    volume_regulariser,
+)
+from pipeline.segmentation.oracle import OracleSegmenter
+from pipeline.sparse import CoordinateManager
+from tests.pipeline.test_dcrm import (
+    VOXEL_M,
+    build_pair,
+    clustered_features,
+    load_pair,
+    saliency_sorted,
+    small_archive,  # noqa: F401  (the fixture)
+    true_matches,
+    with_features,
+)
+
+# s_sem only: on these synthetic clusters s_geo is a tie-break among same-class candidates by tiny saliency
+# differences, which no per-point adapter can learn (with both cues SATR still lifts AR_gt, see below)
+SEMANTIC_DCRM = DcrmConfig(use_geometric=False)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def scans(small_archive):  # noqa: F811
+    return load_pair(small_archive)
+
+
+@pytest.fixture(scope="module")
+def noisy_pair(scans) -> PairInput:
+    """True match inside the top-5 at a random place; oracle semantics carry the class."""
+    source, target, T_target_source = scans
+    pair = build_pair(source, target, OracleSegmenter())
+    return clustered_features(pair, T_target_source, saliency_sorted(pair, 0), seed=0)
+
+
+@pytest.fixture(scope="module")
+def good_pair(scans) -> PairInput:
+    """A discriminative teacher: every target voxel has its own code, the source carries its match's code."""
+    source, target, T_target_source = scans
+    pair = build_pair(source, target, OracleSegmenter())
+    rng = np.random.default_rng(5)
+    codes = rng.standard_normal((pair.target.num_voxels, 32))
+    match, has_match = true_matches(pair, T_target_source)
+    features_src = np.where(
+        has_match[:, None],
+        codes[match] + 0.05 * rng.standard_normal((len(match), 32)),
+        rng.standard_normal((len(match), 32)),
+    )
+    return PairInput(with_features(pair.source, features_src), with_features(pair.target, codes))
+
+
+def stacked_inputs(pair: PairInput) -> tuple[torch.Tensor, torch.Tensor, CoordinateManager]:
+    assert pair.source.sem_embeddings is not None
+    return pair.source.features, pair.source.sem_embeddings, CoordinateManager(pair.source.voxel_coords)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the module
+
+
+def test_parameter_count_is_about_0_07_m_at_the_paper_widths():
+    module = build_module(32, 512, SatrConfig(), torch.Generator().manual_seed(0))
+    assert num_parameters(module) == pytest.approx(70_000, rel=0.05)
+    without_phi_g = build_module(32, 512, SatrConfig(use_residual_extractor=False), torch.Generator().manual_seed(0))
+    assert num_parameters(without_phi_g) == 32 * 128 + 128 + 128 * 32 + 32
+
+
+def test_the_first_pass_returns_the_teacher_features_exactly(noisy_pair):
+    features_geo, features_sem, manager = stacked_inputs(noisy_pair)
+    module = build_module(32, features_sem.shape[1], SatrConfig(), torch.Generator().manual_seed(0))
+    output = module(features_geo, features_sem, manager)
+    assert torch.equal(output.refined, features_geo)
+    assert output.reconstruction is not None and output.reconstruction.shape == features_sem.shape
+
+
+def test_stop_gradients_split_the_losses_between_phi_g_and_the_refiner(noisy_pair):
+    features_geo, features_sem, manager = stacked_inputs(noisy_pair)
+    module = build_module(32, features_sem.shape[1], SatrConfig(), torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        module.alpha.fill_(0.5)  # an open gate, so that both paths carry gradient
+        module.omega_out.weight.normal_(0, 0.1)
+    extractor = [module.w_sem, module.w_geo, module.f_psi, module.w_out, module.f_phi]
+    refiner = [module.omega_hidden, module.omega_out]
+
+    def grads(loss: torch.Tensor) -> tuple[float, float, float]:
+        module.zero_grad(set_to_none=False)
+        for p in module.parameters():
+            p.grad = torch.zeros_like(p)
+        loss.backward()
+        norm = lambda parts: sum(float(p.grad.abs().sum()) for m in parts for p in m.parameters())  # noqa: E731
+        return norm(extractor), norm(refiner), float(module.alpha.grad.abs())
+
+    output = module(features_geo, features_sem, manager)
+    assert output.reconstruction is not None
+    extractor_grad, refiner_grad, alpha_grad = grads(reconstruction_loss(features_sem, output.reconstruction))
+    assert extractor_grad > 0 and refiner_grad == 0 and alpha_grad == 0
+    output = module(features_geo, features_sem, manager)
+    extractor_grad, refiner_grad, alpha_grad = grads(
+        output.refined.square().sum(1).sqrt().mean() + output.refined[:, 0].mean()
+    )
+    assert extractor_grad == 0 and refiner_grad > 0 and alpha_grad > 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the losses
+
+
+def test_rerank_loss_is_the_paper_formula():
+    rng = np.random.default_rng(0)
+    src = F.normalize(torch.randn(6, 8, generator=torch.Generator().manual_seed(1)), dim=1)
+    tgt = F.normalize(torch.randn(10, 8, generator=torch.Generator().manual_seed(2)), dim=1)
+    candidates = torch.from_numpy(np.stack([rng.choice(10, 4, replace=False) for _ in range(6)]))
+    ranks = torch.from_numpy(rng.integers(1, 5, 6))
+    matches = DcrmMatches(
+        src_rows=torch.arange(6),
+        tgt_rows=candidates.gather(1, (ranks - 1)[:, None])[:, 0],
+        ranks=ranks,
+        scores=torch.ones(6),
+        similarities=torch.ones(6),
+        candidates=candidates,
+        candidate_scores=torch.ones(6, 4),
+        num_queries=6,
+    )
+    tau = 0.7
+    expected = 0.0
+    for i in range(6):
+        s = (src[i] @ tgt[candidates[i]].T).double().numpy()
+        j = int(ranks[i]) - 1
+        expected += math.log(1 + sum(math.exp((s[k] - s[j]) / tau) for k in range(4) if k != j)) / 6
+    assert float(rerank_loss(src, tgt, matches, tau)) == pytest.approx(expected, rel=1e-5)
+
+
+def test_volume_regulariser_is_the_paper_formula():
+    features = F.normalize(torch.randn(200, 16, generator=torch.Generator().manual_seed(3)), dim=1)
+    x = features.double().numpy()
+    covariance = np.cov(x.T, bias=True)
+    expected = -0.001 / 2 * np.linalg.slogdet(np.eye(16) + covariance / 0.1**2)[1]
+    assert float(volume_regulariser(features, 0.001, 0.1)) == pytest.approx(expected, rel=1e-4)
+    # more spread -> lower (better) R: the regulariser rewards volume
+    collapsed = F.normalize(features + 5 * torch.ones(16), dim=1)
+    assert float(volume_regulariser(features, 0.001, 0.1)) < float(volume_regulariser(collapsed, 0.001, 0.1))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the EM loop
+
+
+def test_satr_lowers_ar_on_a_noisy_teacher_with_informative_semantics(noisy_pair, scans):
+    T_target_source = scans[2]
+    result = refine_batch([noisy_pair], SatrConfig(), SEMANTIC_DCRM, torch.Generator().manual_seed(0))
+    (pair_result,) = result.pairs
+    before = dcrm(noisy_pair, SEMANTIC_DCRM)
+    assert pair_result.ar_before == pytest.approx(before.average_rank) == pytest.approx(result.ar_history[0])
+    assert pair_result.ar_after == pytest.approx(result.ar_history[-1])
+    positions = (noisy_pair.source.positions, noisy_pair.target.positions)
+    ratio_before = inlier_ratio(before.forward, *positions, T_target_source, VOXEL_M)
+    ratio_after = inlier_ratio(pair_result.dcrm.forward, *positions, T_target_source, VOXEL_M)
+    rank_gt_before = average_rank_gt(before.forward, *positions, T_target_source, VOXEL_M)
+    rank_gt_after = average_rank_gt(pair_result.dcrm.forward, *positions, T_target_source, VOXEL_M)
+    # measured: AR 1.65 -> 1.02, inlier ratio 0.42 -> 0.58, AR_gt 2.91 -> 1.64 in 4 iterations
+    assert pair_result.ar_after < pair_result.ar_before - 0.3
+    assert ratio_after > ratio_before + 0.08 and rank_gt_after < rank_gt_before - 0.8
+    assert 1 <= result.iterations <= 5 and len(result.ar_history) == result.iterations + 1
+    assert result.seconds("satr_m_step") > 0 and result.seconds("satr_e_step") > 0
+    norms = pair_result.features_src.norm(dim=1)
+    assert torch.allclose(norms, torch.ones_like(norms), atol=1e-5)
+
+
+def test_satr_with_both_cues_moves_true_matches_up_the_candidate_lists(noisy_pair, scans):
+    T_target_source = scans[2]
+    config = SatrConfig(max_iterations=3)
+    (pair_result,) = refine_batch([noisy_pair], config, DcrmConfig(), torch.Generator().manual_seed(0)).pairs
+    positions = (noisy_pair.source.positions, noisy_pair.target.positions)
+    before = average_rank_gt(dcrm(noisy_pair, DcrmConfig()).forward, *positions, T_target_source, VOXEL_M)
+    after = average_rank_gt(pair_result.dcrm.forward, *positions, T_target_source, VOXEL_M)
+    assert after < before - 0.8, (before, after)  # measured 2.91 -> 1.6
+
+
+def test_satr_leaves_a_good_teacher_nearly_alone(good_pair):
+    result = refine_batch([good_pair], SatrConfig(), SEMANTIC_DCRM, torch.Generator().manual_seed(0))
+    (pair_result,) = result.pairs
+    # measured: AR 1.164 -> 1.159 after one iteration, refined features at cosine 0.998 to the teacher's
+    assert pair_result.ar_before < 1.25 and pair_result.ar_after < pair_result.ar_before + 0.02
+    cosine = (pair_result.features_src * good_pair.source.features).sum(dim=1)
+    assert float(cosine.mean()) > 0.98
+
+
+def test_two_calls_with_the_same_seed_agree_and_another_seed_differs(noisy_pair):
+    config = SatrConfig(max_iterations=2, steps_per_iteration=3)
+    runs = [refine_batch([noisy_pair], config, SEMANTIC_DCRM, torch.Generator().manual_seed(s)) for s in (4, 4, 5)]
+    first, again, other = (run.pairs[0] for run in runs)
+    assert torch.equal(first.features_src, again.features_src) and torch.equal(first.features_tgt, again.features_tgt)
+    assert torch.equal(first.dcrm.forward.tgt_rows, again.dcrm.forward.tgt_rows)
+    assert runs[0].losses == runs[1].losses and runs[0].ar_history == runs[1].ar_history
+    assert not torch.equal(first.features_src, other.features_src)
+
+
+def test_disabled_satr_is_dcrm_on_the_teacher(noisy_pair):
+    result = refine_batch([noisy_pair], SatrConfig(enabled=False), DcrmConfig(), torch.Generator().manual_seed(0))
+    (pair_result,) = result.pairs
+    assert result.iterations == 0 and result.num_parameters == 0 and result.losses == ()
+    assert pair_result.ar_after == pair_result.ar_before == dcrm(noisy_pair, DcrmConfig()).average_rank
+    assert pair_result.features_src is noisy_pair.source.features
+
+
+def test_every_ablation_switch_runs_and_changes_the_result(noisy_pair):
+    quick = SatrConfig(max_iterations=2, steps_per_iteration=4, ar_tolerance=0.0)
+    variants = {
+        "full": quick,
+        "w/o Phi_g": quick.model_copy(update={"use_residual_extractor": False}),
+        "w/o R": quick.model_copy(update={"use_volume_regulariser": False}),
+        "L_reg": quick.model_copy(update={"loss": "reg"}),
+    }
+    results = {
+        name: refine_batch([noisy_pair], config, SEMANTIC_DCRM, torch.Generator().manual_seed(0))
+        for name, config in variants.items()
+    }
+    full = results["full"].pairs[0].features_src
+    for name, result in results.items():
+        assert result.iterations == 2 and all(math.isfinite(loss) for loss in result.losses), name
+        if name != "full":
+            assert not torch.equal(result.pairs[0].features_src, full), name
+    assert results["w/o Phi_g"].num_parameters < results["full"].num_parameters
+    assert results["full"].losses != results["w/o R"].losses
+
+
+def test_a_batch_of_pairs_shares_one_adapter(noisy_pair, good_pair):
+    config = SatrConfig(max_iterations=1, steps_per_iteration=2)
+    result = refine_batch([noisy_pair, good_pair], config, SEMANTIC_DCRM, torch.Generator().manual_seed(0))
+    assert len(result.pairs) == 2 and result.iterations == 1
+    for pair, pair_result in zip((noisy_pair, good_pair), result.pairs, strict=True):
+        assert pair_result.features_src.shape == pair.source.features.shape
+        assert pair_result.features_tgt.shape == pair.target.features.shape
+        assert int(pair_result.dcrm.forward.tgt_rows.max()) < pair.target.num_voxels
+
+
+def test_the_residual_extractor_needs_semantics(scans):
+    source, target, T_target_source = scans
+    bare = build_pair(source, target, None)
+    pair = clustered_features(bare, T_target_source, saliency_sorted(bare, 0), seed=0)
+    with pytest.raises(ValueError, match="use_residual_extractor=False"):
+        refine_batch([pair], SatrConfig(), DcrmConfig(), torch.Generator().manual_seed(0))
+    result = refine_batch(
+        [pair],
+        SatrConfig(use_residual_extractor=False, max_iterations=1),
+        DcrmConfig(),
+        torch.Generator().manual_seed(0),
+    )
+    assert result.iterations == 1
