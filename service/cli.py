@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from service.cli_common import open_archive_option, select_sequences
+from service.cli_demo import register as register_demo_command
 from service.cli_seg import seg_app
 from service.cli_service import register as register_service_commands
 from service.cli_train import register as register_train_command
@@ -20,6 +21,7 @@ app = typer.Typer(name="caesar", no_args_is_help=True, add_completion=False, hel
 app.add_typer(seg_app, name="seg", help="the frozen segmentation model: train and evaluate")
 register_service_commands(app)  # serve, label, jobs, store
 register_train_command(app)  # train: the unsupervised loop
+register_demo_command(app)  # demo: the whole product on the embedded default
 
 
 class Dataset(str, Enum):
@@ -180,37 +182,6 @@ def _synthesize(out: Path, config: SynthConfig) -> None:
     for r in reports:
         typer.echo(f"{r.layout:>9}: {r.scans} {r.lidar} scans in {r.seconds:.1f} s ({r.scans_per_s:.1f} scans/s)")
     typer.echo(f"archive: {out}")
-
-
-@app.command()
-def demo(
-    out: Annotated[Path, typer.Option(help="folder for the archive and the reports")] = Path("runs/demo"),
-    frames: Annotated[int, typer.Option(min=60, help="10 Hz frames of the synthetic test sequence")] = 160,
-    pairs_per_bin: Annotated[int, typer.Option(min=1, help="evaluation pairs per distance bin")] = 8,
-    max_iterations: Annotated[
-        int, typer.Option(min=1, help="RANSAC iterations (the protocol's is 4,000,000)")
-    ] = 1_000_000,
-    seed: SeedOpt = 0,
-) -> None:
-    """The main job on the embedded default: synthesize a test split, sample its pairs, register, report."""
-    from pipeline.archives import open_archive
-    from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
-    from pipeline.pairs import pairs_of_archive
-    from pipeline.registration import RansacConfig
-    from pipeline.synth.archive import KITTI_DIR, NUSCENES_DIR, SynthConfig, SynthSequence
-
-    config = SynthConfig(seed=seed, sequences=(SynthSequence(name="08", split="test", frames=frames),))
-    _synthesize(out / "archive", config)
-    eval_config = EvalConfig(
-        ransac=RansacConfig(max_iterations=max_iterations), max_pairs_per_bin=pairs_per_bin, seed=seed
-    )
-    for dataset, folder in (("kitti", KITTI_DIR), ("nuscenes", NUSCENES_DIR)):
-        archive = open_archive(dataset, out / "archive" / folder)
-        found = pairs_of_archive(archive, archive.sequences("test"), "eval", seed)
-        report = run_evaluation(archive, found, eval_config)
-        write_report(report, out / f"report_{dataset}.json")
-        typer.echo(format_recall_table(report.summary, f"\nFPFH + RANSAC, synthetic {dataset} test split"))
-    typer.echo(f"\nreports: {out}/report_kitti.json, {out}/report_nuscenes.json")
 
 
 @app.command("train-supervised")

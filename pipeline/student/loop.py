@@ -222,7 +222,8 @@ class UnsupervisedLoop:
 
         with SummaryWriter(str(self.out / "tensorboard")) as writer:
             for name, value in asdict(record).items():
-                if isinstance(value, (int, float)) and not isinstance(value, bool) and name != "epoch":
+                numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+                if numeric and name != "epoch" and math.isfinite(value):
                     writer.add_scalar(name, value, record.epoch)
 
     def _load_records(self) -> list[EpochRecord]:

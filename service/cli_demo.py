@@ -1,0 +1,151 @@
+"""``caesar demo``: the whole product on the embedded default, end to end on one machine.
+
+A synthetic KITTI-like archive (train / val / test sequences), the built-in segmenter trained on its labels,
+the labeling service started in the background (local Ray, DuckDB job table), a few epochs of the unsupervised
+loop on the small FCGF with labeling jobs submitted over HTTP, then the test-split table and the plots.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+DEMO_TOKEN_BYTES = 24
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(demo)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@contextmanager
+def background_service(out: Path, data_root: Path, store_root: Path, token: str) -> Iterator[str]:
+    """``caesar serve`` in a subprocess (its own local Ray); yields its URL and stops it on exit."""
+    import httpx
+
+    port = _free_port()
+    env = os.environ | {
+        "CAESAR_DATA_ROOTS": str(data_root),
+        "CAESAR_STORE_ROOTS": str(store_root),
+        "CAESAR_JOB_DB": str(out / "jobs.duckdb"),
+        "CAESAR_TOKEN": token,
+        "CAESAR_RAY_NUM_CPUS": str(os.cpu_count() or 2),
+    }
+    log = (out / "service.log").open("a")
+    serve = ["serve", "--port", str(port), "--log-level", "warning"]
+    command = [sys.executable, "-c", "from service.cli import app; app()", *serve]
+    process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 180
+        while True:
+            if process.poll() is not None:
+                raise RuntimeError(f"the service exited with {process.returncode}; see {out / 'service.log'}")
+            try:
+                if httpx.get(f"{url}/healthz", timeout=2.0).is_success:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the service did not answer within 180 s; see {out / 'service.log'}")
+            time.sleep(0.5)
+        yield url
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            process.kill()
+        log.close()
+
+
+def demo(
+    out: Annotated[Path, typer.Option(help="folder for the archive, the segmenter, the service and the run")] = Path(
+        "runs/demo"
+    ),
+    train_frames: Annotated[int, typer.Option(min=30, help="10 Hz frames of the training sequence")] = 240,
+    val_frames: Annotated[int, typer.Option(min=30, help="frames of the validation sequence")] = 80,
+    test_frames: Annotated[int, typer.Option(min=60, help="frames of the test sequence")] = 160,
+    seg_scans: Annotated[int, typer.Option(min=2, help="labelled training scans the segmenter learns from")] = 40,
+    epochs: Annotated[int, typer.Option(min=1, help="teacher-student epochs")] = 3,
+    i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch")] = 5,
+    pairs_per_epoch: Annotated[int, typer.Option(min=1, help="training pairs labeled per epoch")] = 16,
+    labeler: Annotated[str, typer.Option(help="caesar, eyoc or nn")] = "caesar",
+    eval_pairs_per_bin: Annotated[int, typer.Option(min=1, help="test pairs per distance bin")] = 4,
+    max_iterations: Annotated[
+        int, typer.Option(min=1, help="RANSAC iterations (the protocol's: 4,000,000)")
+    ] = 1_000_000,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """The main job end to end: synthetic archive, segmenter, service, unsupervised loop, evaluation, plots."""
+    from pipeline.archives import open_archive
+    from pipeline.fcgf import SMALL_FCGF
+    from pipeline.segmentation.unet import TrainConfig, UNetConfig, scan_keys, train_unet
+    from pipeline.student.loop import LoopConfig
+    from pipeline.student.trainer import StudentConfig
+    from pipeline.synth.archive import KITTI_DIR, SynthConfig, SynthSequence
+    from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
+    from service.cli import _synthesize
+    from service.cli_train import evaluate_run, run_training
+
+    start = time.perf_counter()
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    archive_root = out / "archive" / KITTI_DIR
+    if not archive_root.is_dir():
+        sequences = (
+            SynthSequence(name="00", split="train", frames=train_frames),
+            SynthSequence(name="06", split="val", frames=val_frames),
+            SynthSequence(name="08", split="test", frames=test_frames),
+        )
+        _synthesize(out / "archive", SynthConfig(seed=seed, sequences=sequences, layouts=("kitti",)))
+    archive = open_archive("kitti", archive_root)
+
+    seg_checkpoint = out / "segmenter" / "unet.pt"
+    if not seg_checkpoint.exists():
+        typer.echo(f"training the built-in segmenter on {seg_scans} synthetic labelled scans")
+        seg_checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        keys = scan_keys(archive, archive.sequences("train"), seg_scans)
+        train_unet(archive, keys, UNetConfig(), TrainConfig(epochs=1, seed=seed), seg_checkpoint)
+
+    run = out / "run"
+    run.mkdir(exist_ok=True)
+    spec = JobSpec(
+        archive_root=str(archive_root),
+        pairs=PairSelection(protocol="train", split="train", max_pairs=pairs_per_epoch),
+        teacher=TeacherSpec(version="set-per-epoch"),
+        segmenter=SegmenterSpec(name="unet", checkpoint=str(seg_checkpoint)),
+        labeler=labeler,
+        store=str(run / "store"),
+        shard_size=4,
+    )
+    config = LoopConfig(
+        epochs=epochs, i_end=i_end, student=StudentConfig(fcgf=SMALL_FCGF, seed=seed), run_name=f"demo-{labeler}"
+    )
+    token = secrets.token_hex(DEMO_TOKEN_BYTES)
+    with background_service(out, out, run, token) as url:
+        typer.echo(f"labeling service at {url} (docs: {url}/docs; log: {out / 'service.log'})")
+        records = run_training(spec, run, config, "cpu", url, token, None, "local")
+    evaluate_run(spec, run, records, eval_pairs_per_bin, max_iterations, "cpu", seed, baselines={"FPFH": "fpfh"})
+    typer.echo(
+        f'\nquery the store with DuckDB:\n  python -c "from workers.store import open_store; '
+        f"print(open_store('{spec.store}').connect().sql('SELECT epoch, status, count(*), "
+        f"avg(gt_inlier_ratio) FROM pairs GROUP BY ALL ORDER BY ALL'))\"\n"
+        f"  caesar store stats {spec.store} --epoch {epochs - 1}"
+    )
+    typer.echo(f"demo finished in {(time.perf_counter() - start) / 60:.1f} min")

@@ -1,0 +1,99 @@
+"""The assembled labelers on real (synthetic) scan pairs: CAESAR above the EYOC-style baseline with a
+random-init teacher, well-formed outputs, failures as rows, every ablation a valid config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.archives import open_archive
+from pipeline.geometry import transform_points
+from pipeline.labeler.base import LabelerOptionsError, labeler_config, make_labeler
+from pipeline.labeler.caesar import ABLATIONS
+from pipeline.labeler.runner import PairLabelingRunner, build_teacher
+from pipeline.pairs import pairs_of_archive
+from pipeline.segmentation.base import make_segmenter
+from schemas.labels import PairLabels
+
+FAST_SATR = {"satr": {"steps_per_iteration": 3, "max_iterations": 2}}
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory: pytest.TempPathFactory):
+    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
+
+    out = tmp_path_factory.mktemp("labeler")
+    synthesize(out, SynthConfig(seed=9, layouts=("kitti",), kitti_lidar="hdl32e",
+                                sequences=(SynthSequence(name="00", split="train", frames=36),)))  # fmt: skip
+    return open_archive("kitti", out / "kitti")
+
+
+@pytest.fixture(scope="module")
+def pairs(archive):
+    return pairs_of_archive(archive, ["00"], "train", seed=0, i_max=2)[:3]
+
+
+def label_inlier_ratio(archive, pair, labels: PairLabels, radius_m: float = 0.6) -> float:
+    src = archive.load(pair.sequence, pair.source).points
+    tgt = archive.load(pair.sequence, pair.target).points
+    moved = transform_points(pair.T_target_source, src[labels.source_index].astype(np.float64))
+    return float((np.linalg.norm(moved - tgt[labels.target_index], axis=1) < radius_m).mean())
+
+
+def run(archive, pairs, name: str, options: dict | None = None):
+    teacher = build_teacher(None, random_seed=0, small=True)
+    runner = PairLabelingRunner(teacher, make_labeler(name, options), make_segmenter("oracle"))
+    return runner.label(archive, pairs)
+
+
+def test_caesar_labels_are_cleaner_than_the_eyoc_baseline_with_a_random_teacher(archive, pairs) -> None:
+    caesar = run(archive, pairs, "caesar", FAST_SATR)
+    eyoc = run(archive, pairs, "eyoc")
+    nn = run(archive, pairs, "nn")
+    assert all(r.labels.status == "ok" for r in caesar + eyoc + nn)
+    tir = {name: np.mean([label_inlier_ratio(archive, r.pair, r.labels) for r in rows])
+           for name, rows in (("caesar", caesar), ("eyoc", eyoc), ("nn", nn))}  # fmt: skip
+    assert tir["caesar"] > tir["eyoc"] > tir["nn"], tir
+    assert tir["caesar"] > 0.8, tir
+
+
+def test_caesar_output_is_well_formed(archive, pairs) -> None:
+    [row] = run(archive, pairs[:1], "caesar", FAST_SATR | {"rls": {"num_labels": 300}})
+    labels = row.labels
+    n_src = archive.load(row.pair.sequence, row.pair.source).num_points
+    n_tgt = archive.load(row.pair.sequence, row.pair.target).num_points
+    assert labels.num_labels == 300
+    assert labels.source_index.max() < n_src and labels.target_index.max() < n_tgt
+    assert np.all((labels.weights >= 0) & (labels.weights <= 1))
+    assert np.isfinite(labels.T_target_source).all() and np.isfinite(labels.pose_score)
+    assert 1 <= labels.ar_before <= 5 and 1 <= labels.ar_after <= 5 and 1 <= labels.satr_iterations <= 2
+    pairs_set = set(zip(labels.source_index.tolist(), labels.target_index.tolist(), strict=True))
+    assert set(zip(labels.spd_source_index.tolist(), labels.spd_target_index.tolist(), strict=True)) <= pairs_set
+    stages = [name for name, _ in labels.timings]
+    assert stages == ["segment", "describe", "dcrm", "satr", "rls"]
+    assert row.source_hash and row.target_hash
+
+
+def test_a_pair_too_small_to_label_is_a_failed_row(archive, pairs, tmp_path: Path) -> None:
+    import shutil
+
+    copy = tmp_path / "kitti"
+    shutil.copytree(archive.root, copy)
+    pair = pairs[0]
+    scan = copy / "sequences" / "00" / "velodyne" / f"{pair.source:06d}.bin"
+    np.zeros((10, 4), np.float32).tofile(scan)  # ten points at the origin
+    labels_dir = copy / "sequences" / "00" / "labels" / f"{pair.source:06d}.label"
+    np.zeros(10, np.uint32).tofile(labels_dir)
+    [row] = run(open_archive("kitti", copy), [pair], "caesar", FAST_SATR)
+    assert row.labels.status == "failed" and "too few points" in row.labels.error
+
+
+def test_every_ablation_row_is_a_valid_config_and_typos_are_refused() -> None:
+    for name, overrides in ABLATIONS.items():
+        assert labeler_config("caesar", overrides) is not None, name
+    with pytest.raises(LabelerOptionsError, match="satr"):
+        labeler_config("caesar", {"satr": {"enabeld": False}})
+    with pytest.raises(LabelerOptionsError, match="unknown labeler"):
+        labeler_config("sc2", {})
