@@ -10,6 +10,7 @@ import typer
 
 from service.cli_common import open_archive_option, select_sequences
 from service.cli_demo import register as register_demo_command
+from service.cli_label_pair import register as register_label_pair_command
 from service.cli_seg import seg_app
 from service.cli_service import register as register_service_commands
 from service.cli_train import register as register_train_command
@@ -22,6 +23,7 @@ app.add_typer(seg_app, name="seg", help="the frozen segmentation model: train an
 register_service_commands(app)  # serve, label, jobs, store
 register_train_command(app)  # train: the unsupervised loop
 register_demo_command(app)  # demo: the whole product on the embedded default
+register_label_pair_command(app)  # label-pair: one pair, the stage table
 
 
 class Dataset(str, Enum):

@@ -131,6 +131,8 @@ def demo(
         teacher=TeacherSpec(version="set-per-epoch"),
         segmenter=SegmenterSpec(name="unet", checkpoint=str(seg_checkpoint)),
         labeler=labeler,
+        # CPU budget: SC2-PCR on at most 4000 proposals (the KITTI config's 8000 costs ~3x more per pair)
+        labeler_options={"rls": {"sc2": {"max_correspondences": 4000}}} if labeler == "caesar" else {},
         store=str(run / "store"),
         shard_size=4,
     )

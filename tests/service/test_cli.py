@@ -86,10 +86,39 @@ def test_a_folder_archive_has_no_splits(koide_folder, tmp_path):
     assert result.exit_code == 2 and "no splits" in result.output
 
 
+@pytest.mark.slow
 def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
-    result = invoke("demo", "--out", tmp_path, "--frames", 60, "--pairs-per-bin", 1, "--max-iterations", 20000)
+    """The README's main command on a tiny archive: service, loop, evaluation, plots, all real."""
+    result = invoke(
+        "demo", "--out", tmp_path, "--train-frames", 40, "--val-frames", 30, "--test-frames", 60, "--seg-scans", 2,
+        "--epochs", 1, "--pairs-per-epoch", 2, "--eval-pairs-per-bin", 1, "--max-iterations", 5000,
+    )  # fmt: skip
     assert result.exit_code == 0, result.output
-    assert result.output.count("mRR") == 2  # the KITTI and the nuScenes table
-    for dataset in ("kitti", "nuscenes"):
-        report = json.loads((tmp_path / f"report_{dataset}.json").read_text())
-        assert report["summary"]["n_pairs"] >= 1 and report["summary"]["n_errors"] == 0
+    assert result.output.count("mRR") == 2  # the student and the FPFH table
+    run = tmp_path / "run"
+    for name in ("rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png", "epochs.csv", "report_student.json"):
+        assert (run / name).is_file(), name
+    report = json.loads((run / "report_FPFH.json").read_text())
+    assert report["summary"]["n_pairs"] >= 1 and report["summary"]["n_errors"] == 0
+    from workers.store import open_store
+
+    assert open_store(str(run / "store")).epochs() == [0]
+
+
+def test_label_pair_prints_the_stage_table_and_the_label_quality(synthetic_archive):
+    result = invoke(
+        "label-pair", "08/000000", "08/000004", "--root", synthetic_archive / "kitti", "--segmenter", "oracle",
+        "--option", "satr.max_iterations=1", "--option", "satr.steps_per_iteration=2",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    for expected in ("dcrm", "satr", "rls", "tIR", "AR_gt", "RRE"):
+        assert expected in result.output, expected
+
+
+def test_label_pair_refuses_a_bad_scan_id_and_option(synthetic_archive):
+    result = runner.invoke(app, ["label-pair", "08-000000", "08/000004", "--root", str(synthetic_archive / "kitti")])
+    assert result.exit_code == 2 and "SEQUENCE/FRAME" in result.output
+    result = runner.invoke(
+        app, ["label-pair", "08/000000", "08/000004", "--root", str(synthetic_archive / "kitti"), "--option", "k=1"]
+    )
+    assert result.exit_code == 2 and "invalid options" in result.output

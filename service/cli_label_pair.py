@@ -1,0 +1,100 @@
+"""``caesar label-pair``: run a labeler on one pair of an archive and print the stage table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from service.cli_common import open_archive_option, parse_options
+
+
+def register(app: typer.Typer) -> None:
+    app.command("label-pair")(label_pair)
+
+
+def _scan_id(value: str, option: str) -> tuple[str, int]:
+    sequence, sep, frame = value.rpartition("/")
+    if not sep or not frame.isdigit():
+        raise typer.BadParameter(f"expected SEQUENCE/FRAME (e.g. 08/000010), got {value!r}", param_hint=option)
+    return sequence, int(frame)
+
+
+def label_pair(
+    source: Annotated[str, typer.Argument(help="source scan as SEQUENCE/FRAME, e.g. 08/000010")],
+    target: Annotated[str, typer.Argument(help="target scan as SEQUENCE/FRAME")],
+    root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root")],
+    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes, folder")] = "kitti",
+    labeler: Annotated[str, typer.Option(help="caesar, eyoc or nn")] = "caesar",
+    option: Annotated[list[str] | None, typer.Option(help="labeler config field KEY=VALUE (dots nest)")] = None,
+    teacher: Annotated[Path | None, typer.Option(exists=True, help="FCGF checkpoint (default: random init)")] = None,
+    small: Annotated[bool, typer.Option(help="random init of the small FCGF")] = True,
+    segmenter: Annotated[str, typer.Option(help="F_sem: unet, oracle, precomputed or a plugin")] = "unet",
+    segmenter_checkpoint: Annotated[Path | None, typer.Option(help="F_sem checkpoint")] = None,
+    device: Annotated[str, typer.Option(help="torch device")] = "cpu",
+    seed: Annotated[int, typer.Option(help="seed of the random teacher")] = 0,
+) -> None:
+    """Label one pair; with ground-truth poses it also prints the labels' inlier ratio (tIR) and AR_gt."""
+    import numpy as np
+
+    from pipeline.geometry import transform_points
+    from pipeline.labeler.base import LabelerOptionsError, make_labeler
+    from pipeline.labeler.dcrm import average_rank_gt, dcrm
+    from pipeline.labeler.runner import PairLabelingRunner, build_teacher
+    from pipeline.metrics import pose_errors
+    from pipeline.pairs import attach_ground_truth
+    from pipeline.segmentation.base import SegmenterError, make_segmenter
+    from schemas.label_store import GT_INLIER_THRESHOLD_M
+    from schemas.scan import ScanPair
+
+    (seq_src, frame_src), (seq_tgt, frame_tgt) = _scan_id(source, "SOURCE"), _scan_id(target, "TARGET")
+    if seq_src != seq_tgt:
+        raise typer.BadParameter("both scans must belong to one sequence", param_hint="SOURCE/TARGET")
+    archive = open_archive_option(dataset, root)
+    try:
+        the_labeler = make_labeler(labeler, parse_options(option, "--option"))
+    except LabelerOptionsError as error:
+        raise typer.BadParameter(str(error), param_hint="--labeler/--option") from None
+    semantics = None
+    if the_labeler.needs_semantics:
+        try:
+            semantics = make_segmenter(segmenter, segmenter_checkpoint, device)
+        except (SegmenterError, ValueError, OSError) as error:
+            raise typer.BadParameter(str(error), param_hint="--segmenter/--segmenter-checkpoint") from None
+    model = build_teacher(str(teacher) if teacher else None, seed, small, device)
+    [pair] = attach_ground_truth(archive, [ScanPair(seq_src, frame_src, frame_tgt)])
+    [row] = PairLabelingRunner(model, the_labeler, semantics, device).label(archive, [pair])
+    labels = row.labels
+    typer.echo(f"{pair.pair_id} with the {labeler} labeler: {labels.status} {labels.error}".rstrip())
+    typer.echo(f"{'stage':<10}{'seconds':>9}")
+    for stage, seconds in labels.timings:
+        typer.echo(f"{stage:<10}{seconds:9.3f}")
+    typer.echo(f"{'total':<10}{sum(s for _, s in labels.timings):9.3f}")
+    if labels.status != "ok":
+        raise typer.Exit(1)
+    typer.echo(f"labels {labels.num_labels} (of {labels.n_proposals} proposals), SPD targets "
+               f"{len(labels.spd_source_index)}, AR {labels.ar_before:.3f} -> {labels.ar_after:.3f} "
+               f"after {labels.satr_iterations} SATR iterations, pose score {labels.pose_score:.3f}")  # fmt: skip
+    if pair.T_target_source is None:
+        typer.echo("no ground truth for this pair: tIR and AR_gt need poses")
+        return
+    src_scan, tgt_scan = archive.load(pair.sequence, pair.source), archive.load(pair.sequence, pair.target)
+    moved = transform_points(pair.T_target_source, src_scan.points[labels.source_index].astype(np.float64))
+    residual = np.linalg.norm(moved - tgt_scan.points[labels.target_index], axis=1)
+    tir = float((residual < GT_INLIER_THRESHOLD_M).mean())
+    typer.echo(f"tIR {100 * tir:.1f} % (labels within {GT_INLIER_THRESHOLD_M} m under the ground truth)")
+    if np.isfinite(labels.T_target_source).all():
+        rre, rte = pose_errors(labels.T_target_source, pair.T_target_source)
+        typer.echo(f"pose of the labels: RRE {rre:.2f} deg, RTE {rte:.2f} m")
+    if the_labeler.needs_semantics and semantics is not None:
+        from pipeline.labeler.inputs import PairInput, prepare_cloud
+
+        clouds = [prepare_cloud(s.points, model, semantics(s), device) for s in (src_scan, tgt_scan)]
+        config = getattr(the_labeler, "dcrm_config", None)
+        if config is not None:
+            teacher_dcrm = dcrm(PairInput(*clouds), config)
+            ar_gt = average_rank_gt(
+                teacher_dcrm.forward, clouds[0].positions, clouds[1].positions, pair.T_target_source
+            )
+            typer.echo(f"AR_gt of the teacher's candidates {ar_gt:.3f}")
