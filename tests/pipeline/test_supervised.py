@@ -57,3 +57,46 @@ def test_resuming_with_another_network_is_refused(train_archive, tmp_path):
     wider = config.model_copy(update={"fcgf": TINY.model_copy(update={"out_channels": 16})})
     with pytest.raises(ValueError, match="another FCGF config"):
         SupervisedTrainer(train_archive, tmp_path, wider)
+
+
+def test_training_raises_feature_match_recall_over_the_random_init(train_archive):
+    """The reduced "it learns" check: 40 SGD steps on two adjacent-frame pairs (clouds cropped to 20 m) raise
+    top-5 feature-match recall on those pairs well above the random init's."""
+    from pipeline.fcgf import ResUNetBN2C, describe, hardest_contrastive_loss
+    from pipeline.metrics import feature_match_recall
+    from pipeline.supervised import AugmentConfig, _forward
+
+    index = train_archive.index("00")
+    config = SupervisedConfig(fcgf=TINY, augment=AugmentConfig(max_yaw_deg=10.0))
+    clouds = []
+    for source, target in ((2, 3), (10, 11)):
+        src, tgt = (train_archive.load("00", f).points for f in (source, target))
+        src, tgt = src[np.linalg.norm(src, axis=1) < 20], tgt[np.linalg.norm(tgt, axis=1) < 20]
+        clouds.append((src, tgt, np.linalg.inv(index.pose_of(target)) @ index.pose_of(source)))
+
+    def rho5(model):
+        values = []
+        for src, tgt, T in clouds:
+            a, b = describe(model, src), describe(model, tgt)
+            values.append(feature_match_recall(a.points, b.points, a.features, b.features, T, max_points=1000)[5])
+        return float(np.mean(values))
+
+    torch.manual_seed(0)
+    model = ResUNetBN2C(TINY)
+    before = rho5(model)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9)
+    rng, generator = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    model.train()
+    for step in range(40):
+        src, tgt, T = clouds[step % 2]
+        item = augmented_item(src, tgt, T, config, rng)
+        f_src = _forward(model, [item.coords_src], torch.device("cpu"))[0]
+        f_tgt = _forward(model, [item.coords_tgt], torch.device("cpu"))[0]
+        loss = hardest_contrastive_loss(
+            f_src, f_tgt, item.points_src_in_tgt, item.points_tgt, item.pairs, config.loss, generator
+        ).total
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = rho5(model)
+    assert after > 1.5 * before and after > before + 0.05, (before, after)
