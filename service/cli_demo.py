@@ -143,7 +143,8 @@ def demo(
     with background_service(out, out, run, token) as url:
         typer.echo(f"labeling service at {url} (docs: {url}/docs; log: {out / 'service.log'})")
         records = run_training(spec, run, config, "cpu", url, token, None, "local")
-    evaluate_run(spec, run, records, eval_pairs_per_bin, max_iterations, "cpu", seed, baselines={"FPFH": "fpfh"})
+    baselines = {"random init": str(run / "teachers" / "teacher-e000.pt"), "FPFH": "fpfh"}
+    evaluate_run(spec, run, records, eval_pairs_per_bin, max_iterations, "cpu", seed, baselines=baselines)
     typer.echo(
         f'\nquery the store with DuckDB:\n  python -c "from workers.store import open_store; '
         f"print(open_store('{spec.store}').connect().sql('SELECT epoch, status, count(*), "

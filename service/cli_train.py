@@ -161,7 +161,7 @@ def evaluate_run(
             seed=seed,
         )
         report = run_evaluation(archive, test, config)
-        write_report(report, out / f"report_{name}.json")
+        write_report(report, out / f"report_{name.replace(' ', '_')}.json")
         summaries[name] = report.summary
         typer.echo(format_recall_table(report.summary, f"\n{name} ({features}) + RANSAC on the test split"))
     plot_recall_bars(summaries, out / "rr_per_bin.png")

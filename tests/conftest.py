@@ -55,3 +55,14 @@ def ray_local() -> Iterator[None]:
     connect("local", num_cpus=2, object_store_memory=200 * 1024 * 1024)
     yield
     ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """Run torch on one thread in a module: on a shared 2-core machine, two threads per process oversubscribe it."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -38,12 +38,7 @@ CROP_M = 18.0  # and so does a crop around the sensor
 GROUP = 5  # target voxels per feature-space cluster: the true match is somewhere in a top-5 list
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -39,12 +39,7 @@ from tests.pipeline.test_dcrm import (
 SEMANTIC_DCRM = DcrmConfig(use_geometric=False)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

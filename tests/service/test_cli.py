@@ -94,7 +94,7 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
         "--epochs", 1, "--pairs-per-epoch", 2, "--eval-pairs-per-bin", 1, "--max-iterations", 5000,
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    assert result.output.count("mRR") == 2  # the student and the FPFH table
+    assert result.output.count("mRR") == 3  # the student, the random init and FPFH
     run = tmp_path / "run"
     for name in ("rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png", "epochs.csv", "report_student.json"):
         assert (run / name).is_file(), name

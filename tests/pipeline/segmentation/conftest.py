@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from pipeline.archives.formats import build_scan, read_bin, read_bytes, read_label
 from schemas.scan import Scan
@@ -14,13 +13,9 @@ from schemas.semantics import raw_to_train
 from tests.pipeline.segmentation.helpers import make_scan
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Run torch on one thread: on a shared 2-core machine, two threads per process oversubscribe it badly."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+@pytest.fixture(autouse=True)
+def _one_torch_thread(one_torch_thread: None) -> None:
+    """Every segmentation test runs torch on one thread (tests/conftest.py)."""
 
 
 @pytest.fixture
