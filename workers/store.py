@@ -423,8 +423,10 @@ class StoreEpoch:
         """(file, row group) units of the epoch in shard order: what a trainer permutes and splits."""
         return [StoreUnit(f.path, g) for f in self.manifest.files for g in range(f.row_groups)]
 
-    def read_unit(self, unit: StoreUnit, columns: list[str] | None = None) -> pa.Table:
-        """The rows of one unit; refuses a file of another schema version."""
+    def read_unit(self, unit: StoreUnit | tuple[str, int], columns: list[str] | None = None) -> pa.Table:
+        """The rows of one unit (a StoreUnit or a plain (file, row group) pair, as a resumed trainer holds them);
+        refuses a file of another schema version."""
+        unit = StoreUnit(*unit)
         if unit.file not in {f.path for f in self.manifest.files}:
             raise StoreError(f"{unit.file} is not listed in the manifest of epoch {self.epoch}")
         with self.store.fs.open_input_file(self.store.path(unit.file)) as f:

@@ -94,3 +94,62 @@ def test_an_interrupted_epoch_resumes_without_repeating_or_skipping(
     with pytest.raises(ValueError, match="already trained"):
         resumed.train_epoch(0, labels.units, labels.read_unit, None, use_spd=False)
     assert epoch_labels(str(store), 0, 0.0).pairs == len(ok_ids) + labels.pairs - labels.pairs_ok
+
+
+TRAIN_IN_SUBPROCESS = """
+import sys
+from pipeline.archives import open_archive
+from pipeline.fcgf import FCGFConfig
+from pipeline.student.trainer import StudentConfig, StudentTrainer
+from workers.store import open_store
+
+archive_root, store_uri, out = sys.argv[1:4]
+tiny = FCGFConfig(encoder_channels=(8, 16, 16, 16), decoder_channels=(16, 16, 16, 16), conv1_kernel_size=3)
+labels = open_store(store_uri).epoch(0)
+trainer = StudentTrainer(open_archive("kitti", archive_root), out, StudentConfig(fcgf=tiny, batch_size=1,
+                         checkpoint_every=1), None)
+trainer.train_epoch(0, labels.units(), labels.read_unit, None, use_spd=False)
+"""
+
+
+def test_a_killed_trainer_resumes_its_epoch_without_repeating_or_skipping(
+    ray_local: None, loop_archive: Path, tmp_path: Path
+) -> None:
+    """SIGKILL a trainer process after its first mid-epoch checkpoint; a new trainer finishes the epoch."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import torch
+
+    from pipeline.fcgf import save_checkpoint
+    from pipeline.labeler.runner import build_teacher
+    from pipeline.student.dataset import LabelStoreDataset
+    from pipeline.student.loop import LabelRequest
+    from pipeline.student.trainer import STATE_FILE
+
+    store, teacher, run = tmp_path / "store", tmp_path / "teacher.pt", tmp_path / "run"
+    save_checkpoint(teacher, build_teacher(None, small=True))
+    label = in_process_labeling(base_spec(loop_archive, store).model_copy(update={"shard_size": 1}))
+    labels = label(LabelRequest(epoch=0, i_max=2, teacher_checkpoint=teacher, teacher_version="v0"))
+    process = subprocess.Popen([sys.executable, "-c", TRAIN_IN_SUBPROCESS, str(loop_archive), str(store), str(run)])
+    state = run / STATE_FILE
+    deadline = time.monotonic() + 300
+    while not state.exists():
+        assert process.poll() is None, "the trainer ended before its first checkpoint"
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    saved = torch.load(state, weights_only=True)
+    consumed = {(f, g): r for f, g, r in saved["consumed"]}
+    assert saved["running_epoch"] == 0 and 0 < sum(consumed.values()) < labels.pairs
+    archive = open_archive("kitti", loop_archive)
+    dataset = LabelStoreDataset(labels.units, labels.read_unit, archive, 0)
+    before = [row["pair_id"] for unit, rows in consumed.items() for row in dataset.rows_of(unit)[:rows]]
+    resumed = StudentTrainer(archive, run, StudentConfig(fcgf=TINY, batch_size=1, checkpoint_every=1), None)
+    assert resumed.train_epoch(0, labels.units, labels.read_unit, None, use_spd=False) is not None
+    ok_ids = [r["pair_id"] for r in open_store(str(store)).epoch(0).read().to_pylist() if r["status"] == "ok"]
+    assert not set(before) & set(resumed.trained_pair_ids)
+    assert sorted(before + resumed.trained_pair_ids) == sorted(ok_ids)
