@@ -259,19 +259,7 @@ class SupervisedTrainer:
 
     def validate(self) -> tuple[float, float]:
         """Mean top-1 / top-5 feature-match recall over the validation pairs (no pose is estimated)."""
-        if not self.val_pairs:
-            return float("nan"), float("nan")
-        rho1, rho5 = [], []
-        for pair in self.val_pairs:
-            src = describe(self.model, self.archive.load(pair.sequence, pair.source).points, self.device)
-            tgt = describe(self.model, self.archive.load(pair.sequence, pair.target).points, self.device)
-            assert pair.T_target_source is not None  # evaluation pairs carry their ground truth
-            rho = feature_match_recall(
-                src.points, tgt.points, src.features, tgt.features, pair.T_target_source, max_points=VAL_POINTS
-            )
-            rho1.append(rho[1])
-            rho5.append(rho[5])
-        return float(np.mean(rho1)), float(np.mean(rho5))
+        return validation_recall(self.model, self.archive, self.val_pairs, self.device)
 
     def _record(self, log: EpochLog, writer: Any) -> None:
         """Append the CSV row, write the TensorBoard scalars, checkpoint the epoch and refresh ``last.pt``."""
@@ -298,3 +286,25 @@ class SupervisedTrainer:
 
 def _csv_value(value: int | float) -> str:
     return str(value) if isinstance(value, int) else f"{value:.6g}"
+
+
+def validation_recall(
+    model: ResUNetBN2C, archive: Archive, pairs: Sequence[ScanPair], device: torch.device | str
+) -> tuple[float, float]:
+    """Mean top-1 / top-5 feature-match recall of ``model`` over validation ``pairs`` (NaN when there are none).
+
+    Their ground-truth poses are the only ones used: checkpoint selection never sees training or test poses.
+    """
+    if not pairs:
+        return float("nan"), float("nan")
+    rho1, rho5 = [], []
+    for pair in pairs:
+        src = describe(model, archive.load(pair.sequence, pair.source).points, device)
+        tgt = describe(model, archive.load(pair.sequence, pair.target).points, device)
+        assert pair.T_target_source is not None  # evaluation pairs carry their ground truth
+        rho = feature_match_recall(
+            src.points, tgt.points, src.features, tgt.features, pair.T_target_source, max_points=VAL_POINTS
+        )
+        rho1.append(rho[1])
+        rho5.append(rho[5])
+    return float(np.mean(rho1)), float(np.mean(rho5))

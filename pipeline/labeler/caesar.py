@@ -23,8 +23,6 @@ from pipeline.labeler.satr import SatrConfig, SatrPairResult, refine_batch
 from pipeline.labeler.sc2pcr import DegenerateCorrespondences, Sc2PcrConfig, sc2pcr
 from schemas.labels import PairLabels
 
-MIN_VOXELS = 32  # fewer occupied voxels in a cloud cannot give meaningful labels
-
 
 class CaesarConfig(BaseModel):
     """CAESAR's labeler; each switch below is one ablation of the paper's Table 3."""
@@ -77,12 +75,6 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "w/o top-M": {"rls": {"top_m": False}},
 }
 """Table 3's labeler rows as CaesarConfig overrides (w/o SPD and SPD -> L1 are the student's)."""
-
-
-def _too_small(pair: PairInput) -> str | None:
-    if min(pair.source.num_voxels, pair.target.num_voxels) < MIN_VOXELS:
-        return f"too few points: {pair.source.num_voxels} source and {pair.target.num_voxels} target voxels"
-    return None
 
 
 def _mutual_rows(
@@ -138,7 +130,7 @@ class CaesarLabeler:
         results: list[PairLabels | None] = [None] * len(batch)
         valid = []
         for i, pair in enumerate(batch):
-            reason = _too_small(pair)
+            reason = pair.too_small()
             if reason:
                 results[i] = PairLabels.failed(reason)
             else:
@@ -213,7 +205,7 @@ class EyocLabeler:
         return [self.label_pair(pair, generator) for pair in batch]
 
     def label_pair(self, pair: PairInput, generator: torch.Generator) -> PairLabels:
-        reason = _too_small(pair)
+        reason = pair.too_small()
         if reason:
             return PairLabels.failed(reason)
         start = time.perf_counter()

@@ -37,12 +37,24 @@ class CloudInput:
         return self.sem_embeddings is not None and self.sem_probabilities is not None
 
 
+MIN_VOXELS = 32  # a cloud with fewer occupied voxels cannot give meaningful labels
+
+
 @dataclass(frozen=True)
 class PairInput:
     """A source -> target pair; the labeler estimates T_target_source itself (no ground truth here)."""
 
     source: CloudInput
     target: CloudInput
+
+    def too_small(self) -> str | None:
+        """Why the pair cannot be labeled for lack of points, or None."""
+        if min(self.source.num_voxels, self.target.num_voxels) < MIN_VOXELS:
+            return (
+                f"too few points: {self.source.num_voxels} source and {self.target.num_voxels} target voxels "
+                f"(< {MIN_VOXELS})"
+            )
+        return None
 
 
 def prepare_cloud(

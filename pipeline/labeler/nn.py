@@ -17,8 +17,6 @@ from pipeline.labeler.inputs import PairInput, raw_index
 from pipeline.labeler.knn import feature_topk, mutual_mask
 from schemas.labels import PairLabels
 
-MIN_VOXELS = 32  # a cloud with fewer occupied voxels cannot give meaningful labels
-
 
 class NearestNeighbourConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -38,10 +36,9 @@ class NearestNeighbourLabeler:
     def label_pair(self, pair: PairInput) -> PairLabels:
         start = time.perf_counter()
         src, tgt = pair.source, pair.target
-        if min(src.num_voxels, tgt.num_voxels) < MIN_VOXELS:
-            return PairLabels.failed(
-                f"too few points: {src.num_voxels} source and {tgt.num_voxels} target voxels (< {MIN_VOXELS})"
-            )
+        reason = pair.too_small()
+        if reason:
+            return PairLabels.failed(reason)
         sim, nn = feature_topk(src.features, tgt.features, 1)
         sim, nn = sim[:, 0], nn[:, 0]
         keep = torch.ones_like(sim, dtype=torch.bool)

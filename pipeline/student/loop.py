@@ -20,23 +20,21 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.archives.base import Archive
 from pipeline.atomic import atomic_path
-from pipeline.fcgf import ResUNetBN2C, describe, load_checkpoint, save_checkpoint
-from pipeline.metrics import feature_match_recall
+from pipeline.fcgf import ResUNetBN2C, load_checkpoint, save_checkpoint
 from pipeline.pairs import i_max_schedule, limit_per_bin, pairs_of_archive
 from pipeline.segmentation.base import Segmenter
 from pipeline.student.dataset import Unit
 from pipeline.student.ema import copy_into, ema_update
 from pipeline.student.trainer import StudentConfig, StudentTrainer
+from pipeline.supervised import validation_recall
 
 LOOP_STATE = "loop.json"
 EPOCHS_CSV = "epochs.csv"
-VAL_POINTS = 2000
 
 
 class LoopConfig(BaseModel):
@@ -181,19 +179,7 @@ class UnsupervisedLoop:
 
     def validate(self, model: ResUNetBN2C) -> tuple[float, float]:
         """Mean top-1 / top-5 feature-match recall on the validation pairs (their poses are the only GT used)."""
-        if not self.val_pairs:
-            return float("nan"), float("nan")
-        rho1, rho5 = [], []
-        for pair in self.val_pairs:
-            src = describe(model, self.archive.load(pair.sequence, pair.source).points, self.device)
-            tgt = describe(model, self.archive.load(pair.sequence, pair.target).points, self.device)
-            assert pair.T_target_source is not None
-            rho = feature_match_recall(
-                src.points, tgt.points, src.features, tgt.features, pair.T_target_source, max_points=VAL_POINTS
-            )
-            rho1.append(rho[1])
-            rho5.append(rho[5])
-        return float(np.mean(rho1)), float(np.mean(rho5))
+        return validation_recall(model, self.archive, self.val_pairs, self.device)
 
     def best_checkpoint(self) -> Path:
         return self.out / "checkpoints" / "best.pt"
