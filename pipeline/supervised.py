@@ -52,13 +52,20 @@ class AugmentConfig(BaseModel):
     jitter_m: float = Field(0.01, ge=0, description="Gaussian point jitter (EYOC)")
 
 
+# FCGF's KITTI loader calls sample_random_trans(xyz, randg, np.pi / 4) with an angle range in *degrees*, so its
+# rotation augmentation is at most +-0.39 deg about a random axis: in effect none. The supervised baseline keeps
+# that; the student keeps AugmentConfig's full yaw. On our CPU budgets the 180 deg yaw made supervised FCGF learn
+# about 2.5x slower (README, "Supervised FCGF").
+FCGF_KITTI_AUGMENT = AugmentConfig(max_yaw_deg=0.4, max_tilt_deg=0.4)
+
+
 class SupervisedConfig(BaseModel):
     """`caesar train-supervised`: FCGF's KITTI recipe by default (SGD 0.1, momentum 0.8, exponential 0.99)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     fcgf: FCGFConfig = FCGFConfig()
     loss: HardestContrastiveConfig = HardestContrastiveConfig()
-    augment: AugmentConfig = AugmentConfig()
+    augment: AugmentConfig = FCGF_KITTI_AUGMENT
     epochs: int = Field(10, ge=1)
     batch_size: int = Field(2, ge=1, description="pairs per optimiser step")
     lr: float = Field(0.1, gt=0)

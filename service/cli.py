@@ -200,6 +200,10 @@ def train_supervised(
     batch_size: Annotated[int, typer.Option(min=1)] = 2,
     lr: Annotated[float, typer.Option(min=0.0)] = 0.1,
     max_pairs_per_epoch: Annotated[int | None, typer.Option(min=1, help="cap the pairs of an epoch")] = None,
+    val_pairs_per_bin: Annotated[int, typer.Option(min=1, help="validation pairs per distance bin")] = 4,
+    max_yaw_deg: Annotated[
+        float | None, typer.Option(min=0.0, help="random yaw of the source (default: FCGF's KITTI loader, 0.4)")
+    ] = None,
     device: Annotated[str, typer.Option(help="torch device (cpu, cuda, cuda:1)")] = "cpu",
     seed: SeedOpt = 0,
 ) -> None:
@@ -208,17 +212,22 @@ def train_supervised(
     from pydantic import ValidationError
 
     from pipeline.fcgf import SMALL_FCGF, FCGFConfig
-    from pipeline.supervised import SupervisedConfig, SupervisedTrainer
+    from pipeline.supervised import FCGF_KITTI_AUGMENT, SupervisedConfig, SupervisedTrainer
 
+    augment = FCGF_KITTI_AUGMENT
+    if max_yaw_deg is not None:
+        augment = augment.model_copy(update={"max_yaw_deg": max_yaw_deg})
     try:
         config = SupervisedConfig(
             fcgf=SMALL_FCGF if small else FCGFConfig(),
+            augment=augment,
             epochs=epochs,
             progressive=progressive,
             i_end=i_end,
             batch_size=batch_size,
             lr=lr,
             max_pairs_per_epoch=max_pairs_per_epoch,
+            val_pairs_per_bin=val_pairs_per_bin,
             seed=seed,
         )
     except ValidationError as error:

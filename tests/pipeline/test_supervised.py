@@ -64,10 +64,10 @@ def test_training_raises_feature_match_recall_over_the_random_init(train_archive
     top-5 feature-match recall on those pairs well above the random init's."""
     from pipeline.fcgf import ResUNetBN2C, describe, hardest_contrastive_loss
     from pipeline.metrics import feature_match_recall
-    from pipeline.supervised import AugmentConfig, _forward
+    from pipeline.supervised import _forward
 
     index = train_archive.index("00")
-    config = SupervisedConfig(fcgf=TINY, augment=AugmentConfig(max_yaw_deg=10.0))
+    config = SupervisedConfig(fcgf=TINY)  # the shipped recipe: FCGF's KITTI augmentation
     clouds = []
     for source, target in ((2, 3), (10, 11)):
         src, tgt = (train_archive.load("00", f).points for f in (source, target))
@@ -100,3 +100,24 @@ def test_training_raises_feature_match_recall_over_the_random_init(train_archive
         optimizer.step()
     after = rho5(model)
     assert after > 1.5 * before and after > before + 0.05, (before, after)
+
+
+def test_cli_trains_resumes_and_names_a_bad_option(train_archive, tmp_path):
+    import yaml
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    def train(*options: str):
+        base = ["train-supervised", "--root", str(train_archive.root), "--out", str(tmp_path), "--small"]
+        return CliRunner().invoke(app, [*base, "--max-pairs-per-epoch", "1", "--val-pairs-per-bin", "1", *options])
+
+    result = train("--epochs", "1", "--max-yaw-deg", "5")
+    assert result.exit_code == 0, result.output
+    assert "val rho1" in result.output and (tmp_path / LAST_CHECKPOINT).exists()
+    augment = yaml.safe_load((tmp_path / "config.yaml").read_text())["augment"]
+    assert augment["max_yaw_deg"] == 5 and augment["max_tilt_deg"] == 0.4  # the rest stays FCGF's KITTI recipe
+    again = train("--epochs", "2")
+    assert again.exit_code == 0 and "resuming" in again.output and "epoch   1" in again.output, again.output
+    bad = train("--max-yaw-deg", "-1")
+    assert bad.exit_code == 2 and "--max-yaw-deg" in bad.output, bad.output
