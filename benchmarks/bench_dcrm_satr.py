@@ -18,12 +18,12 @@ import resource
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from bench_sparse_conv import median_seconds  # benchmarks/ is on sys.path when a script runs from there
 from scipy.spatial import cKDTree
 
 from pipeline.archives import open_archive
@@ -106,16 +106,6 @@ def stand_in_features(pair: PairInput, T_target_source: np.ndarray, voxel_m: flo
         CloudInput(**{**pair.source.__dict__, "features": unit(features_src)}),
         CloudInput(**{**pair.target.__dict__, "features": unit(features_tgt)}),
     )
-
-
-def median_seconds(run: Callable[[], object], repeats: int) -> float:
-    run()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def peak_rss_mb() -> float:
