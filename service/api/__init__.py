@@ -1,0 +1,1 @@
+"""The REST API as routers (one per resource), their shared dependencies, and the metrics they record."""

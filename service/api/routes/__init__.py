@@ -1,0 +1,1 @@
+"""One router per resource: jobs, stores, system (health and metrics)."""

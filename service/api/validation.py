@@ -1,0 +1,94 @@
+"""A submitted job spec checked against the service's roots and archives; refusals are 422s naming the field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi import Request
+from fastapi.responses import JSONResponse
+
+from schemas.jobs import JobSpec
+from service.settings import Settings
+from service.stores import PathNotAllowed, resolve_under
+
+
+class SpecError(ValueError):
+    """A job spec the service refuses; ``field`` is its dotted location in the body."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field, self.message = field, message
+
+
+def validate_spec(spec: JobSpec, settings: Settings) -> JobSpec:
+    """The spec with every path resolved under its roots, or SpecError naming the first bad field."""
+    if spec.shard_size > settings.max_shard_size:
+        raise SpecError("shard_size", f"shard_size {spec.shard_size} exceeds the service's {settings.max_shard_size}")
+    _check_labeler(spec)
+    archive_root = _resolve(settings.data_roots, spec.archive_root, "archive_root", must_exist=True)
+    if not archive_root.is_dir():
+        raise SpecError("archive_root", f"archive_root {spec.archive_root!r} is not a folder")
+    _check_archive(spec, archive_root)
+    model_roots = settings.data_roots + settings.store_roots
+    teacher = spec.teacher
+    if teacher.checkpoint is not None:
+        checkpoint = _resolve(model_roots, teacher.checkpoint, "teacher.checkpoint", must_exist=True)
+        teacher = teacher.model_copy(update={"checkpoint": str(checkpoint)})
+    segmenter = spec.segmenter
+    if segmenter is not None and segmenter.checkpoint is not None:
+        checkpoint = _resolve(model_roots, segmenter.checkpoint, "segmenter.checkpoint", must_exist=True)
+        segmenter = segmenter.model_copy(update={"checkpoint": str(checkpoint)})
+    store = _resolve(settings.store_roots, spec.store, "store", must_exist=False)
+    if store in settings.store_roots:
+        raise SpecError("store", f"store {spec.store!r} is a store root itself; name a folder under it")
+    if store.exists() and not store.is_dir():
+        raise SpecError("store", f"store {spec.store!r} exists and is not a folder")
+    return spec.model_copy(
+        update={"archive_root": str(archive_root), "store": str(store), "teacher": teacher, "segmenter": segmenter}
+    )
+
+
+def _resolve(roots: tuple[Path, ...], value: str, field: str, *, must_exist: bool) -> Path:
+    try:
+        return resolve_under(roots, value, must_exist=must_exist, what=field)
+    except PathNotAllowed as error:
+        raise SpecError(field, str(error)) from None
+
+
+def _check_labeler(spec: JobSpec) -> None:
+    from pipeline.labeler.base import LABELERS, LabelerOptionsError, labeler_config
+
+    try:
+        labeler_config(spec.labeler, spec.labeler_options)
+    except LabelerOptionsError as error:
+        raise SpecError("labeler" if spec.labeler not in LABELERS else "labeler_options", str(error)) from None
+    if spec.labeler == "caesar" and spec.segmenter is None:
+        raise SpecError("segmenter", "the caesar labeler needs a segmenter (F_sem); give segmenter.name")
+
+
+def _check_archive(spec: JobSpec, root: Path) -> None:
+    from pipeline.archives import ArchiveError, open_archive
+
+    try:
+        archive = open_archive(spec.dataset, root)
+        if spec.pairs.sequences:
+            known = set(archive.sequences(None))
+            missing = [s for s in spec.pairs.sequences if s not in known]
+            if missing:
+                raise SpecError("pairs.sequences", f"unknown sequences {missing}; the archive has {sorted(known)}")
+        elif not archive.sequences(spec.pairs.split):
+            raise SpecError("pairs.split", f"the archive has no sequences of split {spec.pairs.split!r}")
+    except (ArchiveError, OSError) as error:
+        raise SpecError("archive_root", f"cannot open {spec.dataset} archive {spec.archive_root!r}: {error}") from None
+    except ValueError as error:  # an unknown split name
+        if isinstance(error, SpecError):
+            raise
+        raise SpecError("pairs.split", str(error)) from None
+
+
+def spec_error_response(_: Request, error: Exception) -> JSONResponse:
+    assert isinstance(error, SpecError)
+    loc = ["body", *error.field.split(".")]
+    return JSONResponse(
+        status_code=422, content={"detail": [{"loc": loc, "msg": error.message, "type": "value_error"}]}
+    )
