@@ -8,6 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from tests import s3_server
+
+s3_server.configure_environment()  # before any Ray starts: its workers inherit the test S3 endpoint
+
 # ../shared/data beside the project root (CI lays a copy there too); CAESAR_SHARED_DATA overrides it.
 SHARED_DATA = Path(os.environ.get("CAESAR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
@@ -66,3 +70,18 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """moto's S3 server on 127.0.0.1 for the whole session (AWS_ENDPOINT_URL points at it); yields its URL."""
+    port = int(os.environ[s3_server.PORT_ENV])
+    process = s3_server.start_moto(port, tmp_path_factory.mktemp("moto") / "moto.log")
+    yield os.environ["AWS_ENDPOINT_URL"]
+    s3_server.stop(process)
+
+
+@pytest.fixture
+def s3_bucket(s3_endpoint: str) -> str:
+    """A fresh, empty bucket on the test S3 server (its name)."""
+    return s3_server.new_bucket()

@@ -1,20 +1,22 @@
-"""The one step of the label store that needs more than ``pyarrow.fs``: create a small record if it is absent.
+"""The one step of the label store that needs more than plain writes: create a small record if it is absent.
 
 Commit records, epoch claims and attempt markers are created through a ``CommitLog``; whoever creates a key
-first wins and every later ``create`` of it returns False without touching it. ``LocalCommitLog`` does this on
-a POSIX filesystem (also NFS v3+, Lustre, ...) with ``os.link`` of a fully written temporary file: ``link``
-fails with EEXIST when the name exists (``os.rename`` would silently replace it), and the record is complete
-the moment it becomes visible (an ``O_EXCL`` create would show an empty file until written). An object-store
-implementation is a conditional PUT (S3 ``If-None-Match: *``, GCS ``ifGenerationMatch=0``) with the same
-three methods.
+first wins and every later ``create`` of it returns False without touching it. ``ObjectCommitLog`` does this
+through ``pipeline.objstore.create`` below a store root that is a local path or a bucket URI:
+
+- on a POSIX filesystem (also NFS v3+, Lustre, ...) with ``os.link`` of a fully written temporary file: ``link``
+  fails with EEXIST when the name exists (``os.rename`` would silently replace it), and the record is complete
+  the moment it becomes visible (an ``O_EXCL`` create would show an empty file until written);
+- on S3 (and MinIO, R2, moto) with a conditional PUT, ``If-None-Match: *``: the store answers 412 to every
+  writer after the first, so a losing writer learns it lost and touches nothing of the winner's.
 """
 
 from __future__ import annotations
 
-import os
-import uuid
-from pathlib import Path
+from pathlib import PurePosixPath
 from typing import Protocol
+
+from pipeline import objstore
 
 
 class CommitLog(Protocol):
@@ -33,47 +35,26 @@ class CommitLog(Protocol):
         ...
 
 
-class LocalCommitLog:
-    """``CommitLog`` on a local or network POSIX filesystem below ``root``."""
+class ObjectCommitLog:
+    """``CommitLog`` below ``root``: a local (or network) folder, or a bucket prefix such as ``s3://b/labels``."""
 
-    def __init__(self, root: str | Path) -> None:
-        self.root = Path(root)
+    def __init__(self, root: str) -> None:
+        self.root = objstore.normalize(root)
 
     def create(self, key: str, data: bytes) -> bool:
-        path = self._path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-        try:
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            try:
-                os.link(tmp, path)  # atomic create-if-absent of a complete file
-            except FileExistsError:
-                return False
-            return True
-        finally:
-            tmp.unlink(missing_ok=True)
+        return objstore.create(self._uri(key), data)
 
     def read(self, key: str) -> bytes | None:
         try:
-            return self._path(key).read_bytes()
+            return objstore.read_bytes(self._uri(key))
         except FileNotFoundError:
             return None
 
     def list(self, prefix: str) -> list[str]:
-        base = self._path(prefix)
-        if not base.is_dir():
-            return []
-        keys = []
-        for dirpath, _, filenames in os.walk(base):
-            for name in filenames:
-                if not name.startswith("."):  # in-flight temporaries
-                    keys.append(Path(dirpath, name).relative_to(self.root).as_posix())
-        return sorted(keys)
+        base = self._uri(prefix)
+        return [f"{prefix.rstrip('/')}/{rel}" for rel in objstore.list_files(base)]
 
-    def _path(self, key: str) -> Path:
-        if key.startswith("/") or ".." in Path(key).parts:
+    def _uri(self, key: str) -> str:
+        if key.startswith("/") or ".." in PurePosixPath(key).parts:
             raise ValueError(f"commit-log keys are relative paths inside the store, got {key!r}")
-        return self.root / key
+        return objstore.join(self.root, key)

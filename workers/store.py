@@ -7,17 +7,17 @@ Write path (an actor labeling shard S of epoch E, attempt A):
    name, move it to ``teacher=<v>/epoch=E/shard=S/part-S-A.parquet``, then create the commit record through
    the ``CommitLog``. The first record wins; a writer that loses removes its own file.
 
-Read path: an epoch exists for readers once ``write_manifest`` has written its manifest (tmp + replace, after
+Read path: an epoch exists for readers once ``write_manifest`` has written its manifest (atomically, after
 every shard committed or failed); readers list manifest files only, so stray files of crashed or losing
-attempts are never read. File IO goes through ``pyarrow.fs`` (local paths, ``file://``, ``s3://``, ...); the
-commit step alone needs a ``CommitLog`` (``LocalCommitLog`` for filesystems, a conditional PUT for S3).
+attempts are never read. The store lives at a local path, ``file://`` or a bucket URI (``s3://bucket/labels``):
+files are written and read through ``pipeline.objstore`` (an atomic write is tmp + replace locally, one PUT on a
+bucket, where no rename is needed), the commit step through a ``CommitLog`` (``os.link`` locally, a conditional
+PUT ``If-None-Match: *`` on S3), and Parquet datasets and DuckDB scans through a pyarrow filesystem of the URI.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from dataclasses import dataclass
 from pathlib import PurePosixPath
 from typing import Any, NamedTuple, TypeVar
@@ -26,10 +26,10 @@ import duckdb
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
-import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 from pydantic import BaseModel, ValidationError
 
+from pipeline import objstore
 from schemas.label_store import (
     ATTEMPT_FILE,
     ATTEMPTS_DIR,
@@ -55,7 +55,7 @@ from schemas.label_store import (
     check_table_version,
     check_version,
 )
-from workers.commit import CommitLog, LocalCommitLog
+from workers.commit import CommitLog, ObjectCommitLog
 
 R = TypeVar("R", bound=BaseModel)
 
@@ -89,40 +89,38 @@ def open_store(uri: str, create: bool = False, commit_log: CommitLog | None = No
     """Open the label store at a path or URI (``/data/labels``, ``file:///...``, ``s3://bucket/labels``).
 
     ``create`` writes the store metadata when absent (writers); readers get StoreNotFoundError instead.
-    ``commit_log`` defaults to ``LocalCommitLog`` on local filesystems; other filesystems need one to write.
+    ``commit_log`` defaults to ``ObjectCommitLog`` below the store's root.
     """
-    if "://" not in uri:
-        uri = os.path.abspath(uri)
     try:
-        fs, root = pafs.FileSystem.from_uri(uri)
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError) as error:
+        uri = objstore.normalize(uri)
+        store = LabelStore(uri, commit_log or ObjectCommitLog(uri))
+        store._open(create)
+    except (FileNotFoundError, objstore.ObjectIOError) as error:
         raise StoreError(f"cannot open label store {uri!r}: {error}") from None
-    root = root.rstrip("/")
-    if commit_log is None and isinstance(fs, pafs.LocalFileSystem):
-        commit_log = LocalCommitLog(root)
-    store = LabelStore(uri, fs, root, commit_log)
-    store._open(create)
     return store
 
 
 class LabelStore:
     """A label store at ``uri``: epochs of pair rows, each visible once its manifest is written."""
 
-    def __init__(self, uri: str, fs: pafs.FileSystem, root: str, commit_log: CommitLog | None) -> None:
-        self.uri, self.fs, self.root, self._commit_log = uri, fs, root, commit_log
+    def __init__(self, uri: str, commit_log: CommitLog) -> None:
+        self.uri, self.commit_log = uri, commit_log
+        self.fs, self.root = objstore.arrow_filesystem(uri)  # for Parquet datasets and DuckDB scans
         self.metadata = StoreMetadata()
 
     # ---- reading -------------------------------------------------------------------------------------------
 
     def epochs(self) -> list[int]:
         """Epochs that have a manifest (the only ones readers see), ascending."""
-        infos = self.fs.get_file_info(pafs.FileSelector(self.path(EPOCHS_DIR), allow_not_found=True))
+        try:
+            _, folders = objstore.list_dir(self.location(EPOCHS_DIR))
+        except FileNotFoundError:
+            return []
         found = []
-        for info in infos:
-            name = PurePosixPath(info.path).name
-            if info.type == pafs.FileType.Directory and name.startswith("epoch=") and name[6:].isdigit():
+        for name in folders:
+            if name.startswith("epoch=") and name[6:].isdigit():
                 epoch = int(name[6:])
-                if self._exists(MANIFEST_FILE.format(epoch=epoch)):
+                if objstore.exists(self.location(MANIFEST_FILE.format(epoch=epoch))):
                     found.append(epoch)
         return sorted(found)
 
@@ -144,7 +142,7 @@ class LabelStore:
         con = duckdb.connect(duckdb_path or ":memory:")
         epochs = [self.epoch(e) for e in self.epochs()]
         files = [self.path(f.path) for e in epochs for f in e.manifest.files]
-        if files and isinstance(self.fs, pafs.LocalFileSystem):
+        if files and not objstore.is_remote(self.uri):
             listed = ", ".join("'" + f.replace("'", "''") + "'" for f in files)
             con.execute(f"CREATE OR REPLACE TEMP VIEW pairs AS SELECT * FROM read_parquet([{listed}])")
         else:  # other filesystems (and the empty store) through Arrow, scanned lazily by DuckDB
@@ -155,15 +153,6 @@ class LabelStore:
         return con
 
     # ---- writing (actors and the driver) ------------------------------------------------------------------
-
-    @property
-    def commit_log(self) -> CommitLog:
-        if self._commit_log is None:
-            raise StoreError(
-                f"{self.uri}: writing needs a CommitLog for {self.fs.type_name} filesystems (a conditional-put "
-                "implementation); only local filesystems have a built-in one"
-            )
-        return self._commit_log
 
     def claim_epoch(self, epoch: int, teacher_version: str, plan_fingerprint: str, job_id: str) -> EpochClaim:
         """Own ``epoch`` for this teacher and plan, or join the job that owns it with the same ones.
@@ -237,17 +226,12 @@ class LabelStore:
             return CommitOutcome(existing, won=False)
         check_table_version(table.schema)
         rel = DATA_FILE.format(teacher=teacher_version, epoch=epoch, shard=shard, attempt=attempt)
-        tmp = f"{rel}.{uuid.uuid4().hex}.tmp"
-        self.fs.create_dir(self.path(str(PurePosixPath(rel).parent)), recursive=True)
-        try:
-            with self.fs.open_output_stream(self.path(tmp)) as out:
-                pq.write_table(table, out, row_group_size=ROW_GROUP_SIZE, compression=COMPRESSION)
-            self._publish(tmp, rel)
-        finally:
-            self._delete(tmp)
-        size = self.fs.get_file_info(self.path(rel)).size or 0
-        with self.fs.open_input_file(self.path(rel)) as f:
-            row_groups = pq.ParquetFile(f).metadata.num_row_groups
+        buffer = pa.BufferOutputStream()
+        pq.write_table(table, buffer, row_group_size=ROW_GROUP_SIZE, compression=COMPRESSION)
+        data = buffer.getvalue().to_pybytes()
+        self._write_file(rel, data)
+        size = len(data)
+        row_groups = pq.ParquetFile(pa.BufferReader(data)).metadata.num_row_groups
         status = table.column("status").to_pylist()
         record = CommitRecord(
             epoch=epoch,
@@ -271,7 +255,7 @@ class LabelStore:
         if winner is None:
             raise StoreError(f"{self.uri}: commit record of epoch {epoch} shard {shard} exists but cannot be read")
         if winner.file != rel:
-            self._delete(rel)  # lost the race: this file is never listed, remove it now
+            objstore.delete(self.location(rel))  # lost the race: this file is never listed, remove it now
         return CommitOutcome(winner, won=False)
 
     def write_manifest(
@@ -316,14 +300,7 @@ class LabelStore:
             bytes=sum(f.bytes for f in files),
             job_spec=job_spec or {},
         )
-        key = MANIFEST_FILE.format(epoch=epoch)
-        tmp = f"{key}.{uuid.uuid4().hex}.tmp"
-        try:
-            with self.fs.open_output_stream(self.path(tmp)) as out:
-                out.write(_dump(manifest))
-            self._publish(tmp, key)
-        finally:
-            self._delete(tmp)
+        self._write_file(MANIFEST_FILE.format(epoch=epoch), _dump(manifest))
         return manifest
 
     def collect_garbage(self, epoch: int) -> list[str]:
@@ -335,22 +312,23 @@ class LabelStore:
         if claim is None:
             return []
         keep = {r.file for r in self.commit_records(epoch).values()}
-        base = self.path(DATA_DIR.format(teacher=claim.teacher_version, epoch=epoch))
+        data_dir = DATA_DIR.format(teacher=claim.teacher_version, epoch=epoch)
         removed = []
-        for info in self.fs.get_file_info(pafs.FileSelector(base, recursive=True, allow_not_found=True)):
-            if info.type != pafs.FileType.File:
-                continue
-            rel = info.path[len(self.root) + 1 :]
+        for rel in (f"{data_dir}/{f}" for f in objstore.list_files(self.location(data_dir))):
             if rel not in keep:
-                self.fs.delete_file(info.path)
+                objstore.delete(self.location(rel))
                 removed.append(rel)
         return removed
 
     # ---- helpers -------------------------------------------------------------------------------------------
 
     def path(self, rel: str) -> str:
-        """The filesystem path of a store-relative path."""
+        """The path of a store-relative path on ``self.fs`` (the pyarrow filesystem)."""
         return f"{self.root}/{rel}"
+
+    def location(self, rel: str) -> str:
+        """The local path or bucket URI of a store-relative path (for ``pipeline.objstore``)."""
+        return objstore.join(self.uri, rel)
 
     def _dataset(self, files: list[str]) -> ds.Dataset:
         return ds.dataset(files, schema=LABEL_STORE_SCHEMA, format="parquet", filesystem=self.fs)
@@ -360,7 +338,6 @@ class LabelStore:
         if metadata is None:
             if not create:
                 raise StoreNotFoundError(f"{self.uri}: not a label store (no {STORE_METADATA_FILE})")
-            self.fs.create_dir(self.root, recursive=True)
             self.commit_log.create(STORE_METADATA_FILE, _dump(StoreMetadata()))
             metadata = self._read_record(STORE_METADATA_FILE, StoreMetadata)
             assert metadata is not None
@@ -368,22 +345,14 @@ class LabelStore:
             raise StoreError(f"{self.uri}: {STORE_METADATA_FILE} says format {metadata.format!r}, not {STORE_FORMAT}")
         self.metadata = metadata
 
-    def _publish(self, tmp: str, final: str) -> None:
-        """Move a fully written temporary file into place (atomic rename on filesystems)."""
-        self.fs.move(self.path(tmp), self.path(final))
-
-    def _exists(self, rel: str) -> bool:
-        return bool(self.fs.get_file_info(self.path(rel)).type == pafs.FileType.File)
-
-    def _delete(self, rel: str) -> None:
-        if self._exists(rel):
-            self.fs.delete_file(self.path(rel))
+    def _write_file(self, rel: str, data: bytes) -> None:
+        """Write a whole file atomically (tmp + replace locally, one PUT on a bucket)."""
+        objstore.write_bytes(self.location(rel), data)
 
     def _read_record(self, rel: str, model: type[R]) -> R | None:
         """A JSON control record, version-checked; None when absent."""
         try:
-            with self.fs.open_input_stream(self.path(rel)) as f:
-                data = f.read()
+            data = objstore.read_bytes(self.location(rel))
         except FileNotFoundError:
             return None
         try:
@@ -429,10 +398,10 @@ class StoreEpoch:
         unit = StoreUnit(*unit)
         if unit.file not in {f.path for f in self.manifest.files}:
             raise StoreError(f"{unit.file} is not listed in the manifest of epoch {self.epoch}")
-        with self.store.fs.open_input_file(self.store.path(unit.file)) as f:
-            parquet = pq.ParquetFile(f)
-            check_table_version(parquet.schema_arrow)
-            return parquet.read_row_group(unit.row_group, columns=columns)
+        data = objstore.read_bytes(self.store.location(unit.file))  # shard files are small: one GET, retried
+        parquet = pq.ParquetFile(pa.BufferReader(data))
+        check_table_version(parquet.schema_arrow)
+        return parquet.read_row_group(unit.row_group, columns=columns)
 
 
 def store_bytes_per_correspondence(store: LabelStore, epoch: int | None = None) -> float:
@@ -465,7 +434,7 @@ __all__ = [
     "CommitLog",
     "CommitOutcome",
     "LabelStore",
-    "LocalCommitLog",
+    "ObjectCommitLog",
     "StoreConflictError",
     "StoreEpoch",
     "StoreError",

@@ -1,4 +1,7 @@
-"""The label store without Ray: schema round trip, versions, the commit protocol, manifests, DuckDB."""
+"""The label store without Ray: schema round trip, versions, the commit protocol, manifests, DuckDB.
+
+The store tests run twice: on a local folder and on a bucket of the test S3 server (moto, over HTTP).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline import objstore
 from pipeline.labeler.runner import LabeledPair
 from schemas.label_store import (
     LABEL_STORE_SCHEMA,
@@ -23,7 +27,7 @@ from schemas.label_store import (
 )
 from schemas.labels import PairLabels
 from schemas.scan import ScanPair
-from workers.commit import LocalCommitLog
+from workers.commit import ObjectCommitLog
 from workers.store import (
     LabelStore,
     StoreConflictError,
@@ -65,11 +69,23 @@ def shard_table(first: int, n_pairs: int = 3, epoch: int = 0, teacher: str = "t0
     return rows_to_table(pairs, teacher, epoch, [0.5] * (n_pairs - 1) + [None])
 
 
+@pytest.fixture(params=["local", "s3"])
+def root(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """A folder for a store or commit log: a local path, or a prefix in a fresh bucket of the test S3 server."""
+    if request.param == "local":
+        return str(tmp_path)
+    return f"s3://{request.getfixturevalue('s3_bucket')}/labels"
+
+
 @pytest.fixture
-def store(tmp_path: Path) -> LabelStore:
-    s = open_store(str(tmp_path / "store"), create=True)
+def store(root: str) -> LabelStore:
+    s = open_store(objstore.join(root, "store"), create=True)
     s.claim_epoch(0, "t0", "plan-a", "job-1")
     return s
+
+
+def edit_json(uri: str, **changes: object) -> None:
+    objstore.write_bytes(uri, json.dumps(json.loads(objstore.read_bytes(uri)) | changes).encode())
 
 
 def test_schema_round_trip() -> None:
@@ -103,28 +119,25 @@ def test_schema_round_trip() -> None:
 def test_parquet_files_have_small_zstd_row_groups(store: LabelStore) -> None:
     table = pa.concat_tables([shard_table(i * 3) for i in range(50)])  # 150 rows -> 3 row groups of <= 64
     outcome = store.write_shard(table, 0, "t0", 0, 0, "job-1")
-    meta = pq.ParquetFile(store.path(outcome.record.file)).metadata
+    meta = pq.ParquetFile(store.fs.open_input_file(store.path(outcome.record.file))).metadata
     assert meta.num_row_groups == outcome.record.row_groups == 3
     assert max(meta.row_group(i).num_rows for i in range(3)) == ROW_GROUP_SIZE
     assert meta.row_group(0).column(0).compression == "ZSTD"
 
 
-def test_unknown_versions_are_refused(tmp_path: Path, store: LabelStore) -> None:
+def test_unknown_versions_are_refused(root: str, store: LabelStore) -> None:
     store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
     store.write_manifest(0, shards_planned=1)
-    manifest_path = Path(store.path(MANIFEST_FILE.format(epoch=0)))
-    manifest = json.loads(manifest_path.read_text())
-    manifest_path.write_text(json.dumps(manifest | {"schema_version": LABEL_STORE_VERSION + 1}))
+    edit_json(store.location(MANIFEST_FILE.format(epoch=0)), schema_version=LABEL_STORE_VERSION + 1)
     with pytest.raises(StoreVersionError, match="schema version 2"):
         store.epoch(0)
-    metadata_path = Path(store.path(STORE_METADATA_FILE))
-    metadata_path.write_text(json.dumps(json.loads(metadata_path.read_text()) | {"schema_version": 99}))
+    edit_json(store.location(STORE_METADATA_FILE), schema_version=99)
     with pytest.raises(StoreVersionError, match="99"):
         open_store(store.uri)
     with pytest.raises(StoreVersionError, match=r"no caesar\.label_store_version"):
         table_to_pair_labels(shard_table(0).replace_schema_metadata({}))
     with pytest.raises(StoreNotFoundError, match="not a label store"):
-        open_store(str(tmp_path / "elsewhere"))
+        open_store(objstore.join(root, "elsewhere"))
 
 
 def test_two_writers_of_a_shard_give_one_record_and_one_listed_file(store: LabelStore) -> None:
@@ -132,19 +145,18 @@ def test_two_writers_of_a_shard_give_one_record_and_one_listed_file(store: Label
     retry = store.write_shard(shard_table(0), 0, "t0", 4, 1, "job-1")  # finds the record: a no-op
     assert first.won and not retry.won and retry.record == first.record
     # A writer that raced past the record check and lost the create: its file is removed.
-    racing = LabelStore(store.uri, store.fs, store.root, store.commit_log)
+    racing = LabelStore(store.uri, store.commit_log)
     racing.commit_record = lambda epoch, shard: None  # type: ignore[method-assign]
     lost = racing.write_shard(shard_table(0), 0, "t0", 4, 2, "job-1")
     assert not lost.won and lost.record.file == first.record.file
     assert list(store.commit_records(0)) == [4]
-    shard_dir = Path(store.path(first.record.file)).parent
-    assert sorted(p.name for p in shard_dir.iterdir()) == ["part-00004-0.parquet"]
+    assert objstore.list_files(objstore.parent(store.location(first.record.file))) == ["part-00004-0.parquet"]
     manifest = store.write_manifest(0, shards_planned=5)
     assert [f.path for f in manifest.files] == [first.record.file]
 
 
-def test_create_if_absent_is_first_writer_wins(tmp_path: Path) -> None:
-    log = LocalCommitLog(tmp_path)
+def test_create_if_absent_is_first_writer_wins(root: str) -> None:
+    log = ObjectCommitLog(root)
     assert log.create("a/b.json", b"first")
     assert not log.create("a/b.json", b"second")
     assert log.read("a/b.json") == b"first"
@@ -153,23 +165,30 @@ def test_create_if_absent_is_first_writer_wins(tmp_path: Path) -> None:
         log.create("../x", b"")
 
 
-def test_failure_between_temp_write_and_move_leaves_nothing_listed(store: LabelStore) -> None:
-    def crash(tmp: str, final: str) -> None:
-        raise OSError("disk vanished")
+def test_a_crash_between_writing_and_committing_leaves_nothing_listed(store: LabelStore) -> None:
+    real_create = store.commit_log.create
 
-    store._publish = crash  # type: ignore[method-assign]
-    with pytest.raises(OSError, match="disk vanished"):
+    def crash_on_commit(key: str, data: bytes) -> bool:
+        if "/commits/" in key:
+            raise OSError("worker died before its commit record")
+        return real_create(key, data)
+
+    store.commit_log.create = crash_on_commit  # type: ignore[method-assign]
+    with pytest.raises(OSError, match="died before"):
         store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
+    store.commit_log.create = real_create  # type: ignore[method-assign]
     assert store.commit_records(0) == {}
-    data_dir = Path(store.path("teacher=t0/epoch=0"))
-    assert [p for p in data_dir.rglob("*") if p.is_file()] == []  # the temporary was removed too
+    manifest = store.write_manifest(0, shards_planned=1, failed_shards={0: "worker lost"})
+    assert manifest.files == () and store.epoch(0).dataset().count_rows() == 0
+    assert store.collect_garbage(0) == ["teacher=t0/epoch=0/shard=00000/part-00000-0.parquet"]
 
 
 def test_manifest_lists_only_committed_files(store: LabelStore) -> None:
     committed = store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1").record
-    stray = Path(store.path("teacher=t0/epoch=0/shard=00001/part-00001-0.parquet"))  # crashed before its commit
-    stray.parent.mkdir(parents=True)
-    pq.write_table(shard_table(3), stray)
+    stray = store.location("teacher=t0/epoch=0/shard=00001/part-00001-0.parquet")  # crashed before its commit
+    buffer = pa.BufferOutputStream()
+    pq.write_table(shard_table(3), buffer)
+    objstore.write_bytes(stray, buffer.getvalue().to_pybytes())
     manifest = store.write_manifest(0, shards_planned=2, failed_shards={1: "gave up after 3 attempts"})
     assert [f.path for f in manifest.files] == [committed.file]
     assert not manifest.complete and manifest.failed_shards == {1: "gave up after 3 attempts"}
@@ -214,6 +233,7 @@ def test_store_bytes_per_correspondence(store: LabelStore) -> None:
 
 
 def test_duckdb_view_spans_committed_epochs(store: LabelStore, tmp_path: Path) -> None:
+    """Locally DuckDB reads the files itself; on a bucket it scans an Arrow dataset (no httpfs extension)."""
     store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
     store.write_manifest(0, shards_planned=1)
     store.claim_epoch(1, "t1", "plan-b", "job-2")

@@ -1,0 +1,145 @@
+"""The object-IO layer on a local folder and on the test S3 server (moto over HTTP), and its errors."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from pipeline import objstore
+from tests import s3_server
+
+
+@pytest.fixture(params=["local", "s3"])
+def root(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if request.param == "local":
+        return str(tmp_path)
+    return f"s3://{request.getfixturevalue('s3_bucket')}/prefix"
+
+
+def test_write_read_list_delete(root: str) -> None:
+    a, b = objstore.join(root, "x", "a.bin"), objstore.join(root, "x", "sub", "b.bin")
+    objstore.write_bytes(a, b"first")
+    objstore.write_bytes(a, b"second")  # replaces whole
+    objstore.write_bytes(b, b"b")
+    assert objstore.read_bytes(a) == b"second"
+    assert objstore.exists(a) and not objstore.exists(objstore.join(root, "x"))
+    assert objstore.is_dir(objstore.join(root, "x")) and not objstore.is_dir(objstore.join(root, "y"))
+    assert objstore.list_dir(objstore.join(root, "x")) == (["a.bin"], ["sub"])
+    assert objstore.list_files(objstore.join(root, "x")) == ["a.bin", "sub/b.bin"]  # no temporaries left
+    assert objstore.list_files(objstore.join(root, "nothing")) == []
+    objstore.delete(a)
+    objstore.delete(a)  # absent: no error
+    assert not objstore.exists(a)
+    with pytest.raises(FileNotFoundError, match=r"a\.bin"):
+        objstore.read_bytes(a)
+    with pytest.raises(FileNotFoundError):
+        objstore.list_dir(objstore.join(root, "nothing"))
+
+
+def test_create_is_first_writer_wins(root: str) -> None:
+    key = objstore.join(root, "commits", "shard=1.json")
+    assert objstore.create(key, b"winner")
+    assert not objstore.create(key, b"loser")
+    assert objstore.read_bytes(key) == b"winner"
+    assert objstore.create(key, b"winner")  # a retried create finding its own bytes: it had won
+
+
+def test_many_racing_creators_have_one_winner(root: str) -> None:
+    key = objstore.join(root, "race.json")
+    wins: list[bool] = []
+    threads = [threading.Thread(target=lambda i=i: wins.append(objstore.create(key, b"w%d" % i))) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert wins.count(True) == 1
+    assert objstore.read_bytes(key) in {b"w%d" % i for i in range(8)}
+
+
+def test_uris(tmp_path: Path) -> None:
+    assert objstore.is_remote("s3://b/k") and not objstore.is_remote("/data/x") and not objstore.is_remote("file:///x")
+    assert objstore.normalize("file:///data/x") == "/data/x" and objstore.normalize("s3://b/p/") == "s3://b/p"
+    assert objstore.join("s3://b/p/", "q", "r.bin") == "s3://b/p/q/r.bin"
+    assert objstore.parent("s3://b/p/q.bin") == "s3://b/p" and objstore.name("s3://b/p/q.bin") == "q.bin"
+    with pytest.raises(objstore.ObjectIOError, match="unsupported URI scheme 'ftp'"):
+        objstore.normalize("ftp://host/x")
+
+
+def test_a_missing_bucket_is_named(s3_endpoint: str) -> None:
+    with pytest.raises(FileNotFoundError, match=r"s3://no-such-bucket-here/k: .*bucket does not exist"):
+        objstore.read_bytes("s3://no-such-bucket-here/k")
+    with pytest.raises(FileNotFoundError, match="no-such-bucket-here"):
+        objstore.write_bytes("s3://no-such-bucket-here/k", b"x")
+
+
+@pytest.fixture
+def fast_retries(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(objstore.ATTEMPTS_ENV, "3")
+
+
+def test_an_unreachable_endpoint_fails_after_the_retries(monkeypatch: pytest.MonkeyPatch, fast_retries: None) -> None:
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{s3_server.free_port()}")  # nothing listens
+    start = time.monotonic()
+    with pytest.raises(objstore.ObjectStoreUnavailableError, match=r"s3://b/k: read failed 3 times over .* s"):
+        objstore.read_bytes("s3://b/k")
+    assert time.monotonic() - start >= 0.2  # backed off between the tries
+    assert not isinstance(objstore.ObjectStoreUnavailableError("x"), OSError | ValueError)
+
+
+def test_an_endpoint_that_comes_back_is_retried_through(monkeypatch: pytest.MonkeyPatch, s3_bucket: str) -> None:
+    key = f"s3://{s3_bucket}/k.bin"
+    objstore.write_bytes(key, b"payload")
+    proxy = s3_server.EndpointProxy(s3_server.free_port(), int(os.environ[s3_server.PORT_ENV]))
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{proxy.port}")
+    restart = threading.Timer(1.0, proxy.start)  # the endpoint is down for the first second
+    restart.start()
+    try:
+        assert objstore.read_bytes(key) == b"payload"
+    finally:
+        restart.join()
+        proxy.stop()
+    assert proxy.connections >= 1
+
+
+@pytest.fixture(scope="module")
+def denying_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A second moto server with authentication on: the test credentials are unknown there, every call is denied."""
+    port = s3_server.free_port()
+    os.environ["INITIAL_NO_AUTH_ACTION_COUNT"] = "0"
+    try:
+        process = s3_server.start_moto(port, tmp_path_factory.mktemp("moto-auth") / "moto.log")
+    finally:
+        del os.environ["INITIAL_NO_AUTH_ACTION_COUNT"]
+    yield f"http://127.0.0.1:{port}"
+    s3_server.stop(process)
+
+
+def test_a_denied_request_is_named_and_not_retried(monkeypatch: pytest.MonkeyPatch, denying_endpoint: str) -> None:
+    monkeypatch.setenv("AWS_ENDPOINT_URL", denying_endpoint)
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "AKIDUNKNOWNKEY")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "never-in-a-message")
+    start = time.monotonic()
+    with pytest.raises(
+        objstore.ObjectIOError, match=r"s3://bkt/x: write denied \(PermissionError: .*Access Key"
+    ) as write:
+        objstore.write_bytes("s3://bkt/x", b"1")
+    with pytest.raises(objstore.ObjectIOError, match=r"s3://bkt/p: list denied") as listing:
+        objstore.list_dir("s3://bkt/p")
+    assert time.monotonic() - start < 5  # not retried
+    assert "never-in-a-message" not in str(write.value) + str(listing.value)
+
+
+def test_arrow_filesystem_reads_what_objstore_wrote(root: str) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    buffer = pa.BufferOutputStream()
+    pq.write_table(pa.table({"x": [1, 2, 3]}), buffer)
+    objstore.write_bytes(objstore.join(root, "t.parquet"), buffer.getvalue().to_pybytes())
+    fs, path = objstore.arrow_filesystem(objstore.join(root, "t.parquet"))
+    assert pq.read_table(path, filesystem=fs).column("x").to_pylist() == [1, 2, 3]
