@@ -139,8 +139,12 @@ class CloudCues:
 
 
 def cloud_cues(cloud: CloudInput, config: DcrmConfig) -> CloudCues:
-    """Saliency of ``cloud.positions`` and its semantic outputs, as the config's switches ask."""
-    saliency = geometric_saliency(cloud.positions, config.saliency_neighbours) if config.use_geometric else None
+    """Saliency of ``cloud.positions`` (the scan cache's when its k is the config's) and its semantic outputs,
+    as the config's switches ask."""
+    saliency = None
+    if config.use_geometric:
+        precomputed = cloud.saliency is not None and cloud.saliency_neighbours == config.saliency_neighbours
+        saliency = cloud.saliency if precomputed else geometric_saliency(cloud.positions, config.saliency_neighbours)
     probabilities = embeddings = None
     if config.use_semantic and cloud.has_semantics:
         assert cloud.sem_probabilities is not None and cloud.sem_embeddings is not None

@@ -27,6 +27,8 @@ class CloudInput:
     features: torch.Tensor  # (M, d_geo) float32 teacher features F_geo, L2-normalised
     sem_embeddings: torch.Tensor | None  # (M, d_sem) float32 F_sem at the representative points
     sem_probabilities: torch.Tensor | None  # (M, C) float32 softmax of F_sem's logits
+    saliency: torch.Tensor | None = None  # (M,) float32 rho over ``saliency_neighbours`` neighbours (scan cache)
+    saliency_neighbours: int | None = None  # the k of ``saliency``; None when it was not precomputed
 
     @property
     def num_voxels(self) -> int:
@@ -35,6 +37,20 @@ class CloudInput:
     @property
     def has_semantics(self) -> bool:
         return self.sem_embeddings is not None and self.sem_probabilities is not None
+
+
+@dataclass(frozen=True)
+class VoxelCues:
+    """A scan's teacher-independent products at the labeler's voxels (what the scan cache stores).
+
+    Rows follow ``voxelize(points, voxel_size)``: ``voxel_to_point`` must equal that voxelisation's map.
+    """
+
+    voxel_to_point: np.ndarray  # (M,) int64 representative raw point of each voxel
+    sem_embeddings: np.ndarray  # (M, d_sem) float32 F_sem at the representative points
+    sem_probabilities: np.ndarray  # (M, C) float32 softmax of F_sem's logits there
+    saliency: np.ndarray  # (M,) float32 geometric saliency rho of the representative points
+    saliency_neighbours: int  # the k of ``saliency``
 
 
 MIN_VOXELS = 32  # a cloud with fewer occupied voxels cannot give meaningful labels
@@ -62,8 +78,13 @@ def prepare_cloud(
     teacher: ResUNetBN2C,
     semantics: SegmenterOutput | None,
     device: torch.device | str = "cpu",
+    cues: VoxelCues | None = None,
 ) -> CloudInput:
-    """Voxelise ``points`` (N, 3) at the teacher's voxel size, run the teacher in eval mode, attach F_sem."""
+    """Voxelise ``points`` (N, 3) at the teacher's voxel size, run the teacher in eval mode, attach F_sem.
+
+    F_sem comes from ``semantics`` (per raw point) or, precomputed at these voxels, from ``cues`` (which also
+    carry the saliency); a ``cues`` whose voxels are not this voxelisation's raises ValueError.
+    """
     voxels = voxelize(points, teacher.config.voxel_size, device=device)
     ones = torch.ones(len(voxels.coords), teacher.config.in_channels, device=device)
     was_training = teacher.training
@@ -72,8 +93,17 @@ def prepare_cloud(
         features = teacher(SparseTensor.from_coords(voxels.coords, ones)).features.float()
     teacher.train(was_training)
     voxel_to_point = voxels.voxel_to_point.cpu().numpy()
-    sem_embeddings = sem_probabilities = None
-    if semantics is not None:
+    sem_embeddings = sem_probabilities = saliency = None
+    if cues is not None:
+        if not np.array_equal(cues.voxel_to_point, voxel_to_point):
+            raise ValueError(
+                f"precomputed cues hold {len(cues.voxel_to_point)} voxels that are not this scan's "
+                f"{len(voxel_to_point)} voxels at {teacher.config.voxel_size} m"
+            )
+        sem_embeddings = torch.from_numpy(cues.sem_embeddings).float().to(device)
+        sem_probabilities = torch.from_numpy(cues.sem_probabilities).float().to(device)
+        saliency = torch.from_numpy(cues.saliency).float().to(device)
+    elif semantics is not None:
         if semantics.num_points != len(points):
             raise ValueError(f"segmenter output has {semantics.num_points} points, the scan {len(points)}")
         sem_embeddings = torch.from_numpy(semantics.embeddings[voxel_to_point]).float().to(device)
@@ -86,6 +116,8 @@ def prepare_cloud(
         features=features,
         sem_embeddings=sem_embeddings,
         sem_probabilities=sem_probabilities,
+        saliency=saliency,
+        saliency_neighbours=None if cues is None else cues.saliency_neighbours,
     )
 
 
