@@ -284,7 +284,8 @@ def _transient(error: BaseException) -> bool:
 def _deterministic(uri: str, what: str, error: Exception) -> Exception:
     if isinstance(error, FileNotFoundError):
         cause = str(error)
-        detail = cause if "bucket" in cause.lower() else "no such object"
+        missing = "no such folder (no objects below it)" if what == "list" else "no such object"
+        detail = cause if "bucket" in cause.lower() else missing
         return FileNotFoundError(f"{uri}: {detail}")
     if isinstance(error, FileExistsError):
         return FileExistsError(f"{uri}: already exists")

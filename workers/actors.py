@@ -13,7 +13,6 @@ import os
 import socket
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,7 +52,10 @@ class ShardResult:
 class ShardLabeler:
     """Owns the models of one job; ``label_shard(task)`` labels and commits one shard."""
 
-    def __init__(self, spec: JobSpec, device: str | None = None, torch_threads: int | None = 1) -> None:
+    def __init__(
+        self, spec: JobSpec, device: str | None = None, torch_threads: int | None = 1, archive: Archive | None = None
+    ) -> None:
+        """``archive``: the driver's, with the sequence indices it built while planning (none are rebuilt here)."""
         import torch
 
         if torch_threads is not None:
@@ -67,7 +69,7 @@ class ShardLabeler:
             segmenter = make_segmenter(seg.name, checkpoint=seg.checkpoint, device=self.device, **seg.options)
         labeler = make_labeler(spec.labeler, spec.labeler_options)
         self.runner = PairLabelingRunner(teacher, labeler, segmenter, self.device)
-        self.archive = open_archive(spec.dataset, spec.archive_root)
+        self.archive = archive if archive is not None else open_archive(spec.dataset, spec.archive_root)
         self.store = open_store(spec.store, create=True)
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
 
@@ -125,7 +127,7 @@ class RecordingArchive:
 
     def __init__(self, inner: Archive) -> None:
         self.inner = inner
-        self.root: Path = inner.root
+        self.root = inner.root
         self.has_splits = inner.has_splits
         self.train_start_every = inner.train_start_every
         self.train_max_distance_m = inner.train_max_distance_m

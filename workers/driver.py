@@ -30,7 +30,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from pipeline.archives import Archive, open_archive
 from pipeline.labeler.base import labeler_config
+from pipeline.objstore import ObjectStoreUnavailableError
 from schemas.jobs import JobProgress, JobSpec, JobState, ShardCounts
 from schemas.label_store import CommitRecord
 from workers.actors import ShardResult, ShardTask, labeler_actor_class
@@ -149,6 +151,8 @@ class _JobRun:
         self.first_dispatch: float | None = None
         self.cancelling = False
         self.plan: JobPlan | None = None
+        self.archive: Archive | None = None
+        self.archive_ref: Any = None  # the planned archive in Ray's object store, shared by the actors
 
     # the job, top to bottom
 
@@ -174,7 +178,8 @@ class _JobRun:
         """Plan the shards, claim the epoch, and find what earlier runs of the job committed."""
         spec = self.spec
         labeler_config(spec.labeler, spec.labeler_options)  # bad options fail here, before any actor starts
-        self.plan = plan = plan_job(spec)
+        self.archive = open_archive(spec.dataset, spec.archive_root)
+        self.plan = plan = plan_job(spec, self.archive)  # builds the index of every sequence once, for the job
         store = open_store(spec.store, create=True)
         store.claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, self.job_id)
         self.committed = {s: r for s, r in store.commit_records(spec.epoch).items() if s < len(plan.shards)}
@@ -257,8 +262,12 @@ class _JobRun:
         self.slots = [self.new_slot(i, 0) for i in range(n)]
 
     def new_slot(self, index: int, generation: int) -> _Slot:
+        import ray
+
         name = f"caesar-labeler-{self.job_id}-{self.run_token}-{index}-{generation}"
-        handle = labeler_actor_class(self.spec, name=name).remote(self.spec)
+        if self.archive_ref is None:
+            self.archive_ref = ray.put(self.archive)  # the planned archive, indices included, for every actor
+        handle = labeler_actor_class(self.spec, name=name).remote(self.spec, archive=self.archive_ref)
         self.report.actor_names.append(name)
         return _Slot(index, generation, name, handle, handle.ready.remote())
 
@@ -420,8 +429,8 @@ def _classify(error: Exception) -> str:
 
     if isinstance(error, rx.RayTaskError):
         cause = error.cause if isinstance(error.cause, BaseException) else None
-        if isinstance(cause, OSError | MemoryError | TimeoutError):
-            return "transient"  # e.g. a network filesystem hiccup while writing the shard
+        if isinstance(cause, OSError | MemoryError | TimeoutError | ObjectStoreUnavailableError):
+            return "transient"  # e.g. a network filesystem hiccup, or a bucket unreachable through its retries
         return "deterministic"
     if isinstance(error, rx.RayActorError | rx.WorkerCrashedError | rx.NodeDiedError | rx.OutOfMemoryError):
         return "actor"

@@ -6,6 +6,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol, TypeVar
 
+from pipeline import objstore
 from schemas.scan import Scan, SequenceIndex
 
 
@@ -14,9 +15,9 @@ class ArchiveError(ValueError):
 
 
 class Archive(Protocol):
-    """A LiDAR archive on disk: sequences of frames with sensor poses."""
+    """A LiDAR archive in a folder or under a bucket prefix: sequences of frames with sensor poses."""
 
-    root: Path
+    root: str  # an absolute local path or a bucket URI (s3://bucket/prefix)
     has_splits: bool  # whether sequences(split) knows train / val / test
     train_start_every: int  # training pairs start every this many frames (KITTI 11, nuScenes 8)
     train_max_distance_m: float | None  # training pairs farther apart are dropped (nuScenes 100 m)
@@ -47,7 +48,15 @@ def register_archive(name: str) -> Callable[[A], A]:
 
 
 def open_archive(dataset: str, root: str | Path, **options: object) -> Archive:
-    """Open an archive by dataset name ("kitti", "nuscenes", "folder")."""
+    """Open an archive by dataset name ("kitti", "nuscenes", "folder") at a local path or bucket URI."""
     if dataset not in ARCHIVES:
         raise ValueError(f"unknown dataset {dataset!r}; valid: {', '.join(sorted(ARCHIVES))}")
-    return ARCHIVES[dataset](Path(root), **options)
+    return ARCHIVES[dataset](root, **options)
+
+
+def archive_root(root: str | Path) -> str:
+    """An archive root as archives keep it: an absolute local path, or a bucket URI without a trailing slash."""
+    try:
+        return objstore.normalize(root)
+    except objstore.ObjectIOError as error:
+        raise ArchiveError(str(error)) from None

@@ -3,21 +3,23 @@
 Layout: either ROOT holds the scans itself (one sequence, named after ROOT) or ROOT holds subfolders of scans
 (one sequence per subfolder). Within a sequence, frame k is the k-th scan file in natural name order, and line k of
 the poses file is its LiDAR pose T_world_sensor: KITTI style (12 numbers, row-major 3x4) or TUM
-(``timestamp tx ty tz qx qy qz qw``).
+(``timestamp tx ty tz qx qy qz qw``). ROOT may be a bucket URI: its folders are listed once, scans read by key.
 """
 
 from __future__ import annotations
 
 import re
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from pipeline.archives.base import ArchiveError, register_archive
+from pipeline import objstore
+from pipeline.archives.base import ArchiveError, archive_root, register_archive
 from pipeline.archives.formats import (
     Cloud,
     bin_from_bytes,
     build_scan,
+    list_folder,
     pcd_from_bytes,
     ply_from_bytes,
     read_bytes,
@@ -47,14 +49,14 @@ class FolderArchive:
 
     def __init__(
         self,
-        root: Path,
+        root: str | Path,
         *,
         bin_fields: int = 4,
         poses: str | Path | None = None,
         poses_format: str | None = None,
         sequence: str | None = None,
     ) -> None:
-        self.root = Path(root)
+        self.root = archive_root(root)
         if bin_fields < 3:
             raise ValueError(f"bin_fields must be >= 3 (x, y, z first), got {bin_fields}")
         if poses_format is not None and poses_format not in POSE_FORMATS:
@@ -81,7 +83,7 @@ class FolderArchive:
         """Read the ``frame``-th scan file of a sequence."""
         paths, index = self._scan_paths(sequence), self.index(sequence)
         if not 0 <= frame < len(paths):
-            raise ArchiveError(f"{paths[0].parent}: no frame {frame}; valid: 0..{len(paths) - 1}")
+            raise ArchiveError(f"{objstore.parent(paths[0])}: no frame {frame}; valid: 0..{len(paths) - 1}")
         path = paths[frame]
         data = read_bytes(path)
         points, intensity = self._parse(data, path)
@@ -89,13 +91,13 @@ class FolderArchive:
         timestamp_s = None if index.timestamps_s is None else float(index.timestamps_s[frame])
         return build_scan(sequence, frame, data, path, points, intensity, T_world_sensor, None, timestamp_s)
 
-    def _scan_paths(self, sequence: str) -> list[Path]:
+    def _scan_paths(self, sequence: str) -> list[str]:
         if sequence not in self._scans:
             raise ArchiveError(f"{self.root}: no sequence {sequence!r}; valid: {', '.join(sorted(self._scans))}")
         return self._scans[sequence]
 
-    def _parse(self, data: bytes, path: Path) -> Cloud:
-        suffix = path.suffix.lower()
+    def _parse(self, data: bytes, path: str) -> Cloud:
+        suffix = PurePosixPath(path).suffix.lower()
         if suffix == ".ply":
             return ply_from_bytes(data, path)
         if suffix == ".pcd":
@@ -106,47 +108,49 @@ class FolderArchive:
     def _build_index(self, sequence: str) -> SequenceIndex:
         paths = self._scan_paths(sequence)
         frames = np.arange(len(paths), dtype=np.int64)
-        poses_path = self._poses_path(paths[0].parent)
+        sequence_dir = objstore.parent(paths[0])
+        poses_path = self._poses_path(sequence_dir)
         if poses_path is None:
             return SequenceIndex(sequence, frames, None)
         timestamps, T_world_sensor = self._read_poses(poses_path)
         if len(T_world_sensor) != len(paths):
             raise ArchiveError(
-                f"{poses_path}: {len(T_world_sensor)} poses for {len(paths)} scans in {paths[0].parent}; "
+                f"{poses_path}: {len(T_world_sensor)} poses for {len(paths)} scans in {sequence_dir}; "
                 "line k must be the pose of the k-th scan in natural name order"
             )
         return SequenceIndex(sequence, frames, T_world_sensor, timestamps)
 
-    def _poses_path(self, sequence_dir: Path) -> Path | None:
-        path = sequence_dir / (self.poses or DEFAULT_POSES)
-        if path.is_file():
+    def _poses_path(self, sequence_dir: str) -> str | None:
+        poses = str(self.poses or DEFAULT_POSES)
+        path = poses if objstore.is_remote(poses) or Path(poses).is_absolute() else objstore.join(sequence_dir, poses)
+        if objstore.exists(path):
             return path
         if self.poses is not None:
             raise ArchiveError(f"{path}: poses file not found (poses={str(self.poses)!r})")
         return None
 
-    def _read_poses(self, path: Path) -> tuple[np.ndarray | None, np.ndarray]:
+    def _read_poses(self, path: str) -> tuple[np.ndarray | None, np.ndarray]:
         """(timestamps (F,) or None, T_world_sensor (F, 4, 4)) in the configured or inferred format."""
-        fmt = self.poses_format or ("tum" if path.suffix.lower() == ".tum" else "kitti")
+        fmt = self.poses_format or ("tum" if path.lower().endswith(".tum") else "kitti")
         if fmt == "tum":
             return read_tum_poses(path)
         return None, read_kitti_poses(path)
 
 
-def _scan_files(folder: Path) -> list[Path]:
-    """Scan files of one folder in natural name order (``9.bin`` before ``10.bin``)."""
-    scans = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES]
-    return sorted(scans, key=lambda p: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)])
+def _scan_files(folder: str, names: list[str]) -> list[str]:
+    """The scan files among a folder's file names, in natural name order (``9.bin`` before ``10.bin``)."""
+    scans = [n for n in names if PurePosixPath(n).suffix.lower() in SCAN_SUFFIXES]
+    scans.sort(key=lambda n: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", n)])
+    return [objstore.join(folder, n) for n in scans]
 
 
-def _discover(root: Path, sequence: str | None) -> dict[str, list[Path]]:
+def _discover(root: str, sequence: str | None) -> dict[str, list[str]]:
     """Sequence name -> its scan files: ROOT itself if it holds scans, else each subfolder holding scans."""
-    if not root.is_dir():
-        raise ArchiveError(f"{root}: not a folder")
-    flat = _scan_files(root)
+    files, folders = list_folder(root)
+    flat = _scan_files(root, files)
     if flat:
-        return {sequence or root.resolve().name: flat}
-    nested = {d.name: _scan_files(d) for d in sorted(root.iterdir()) if d.is_dir()}
+        return {sequence or objstore.name(root): flat}
+    nested = {d: _scan_files(objstore.join(root, d), list_folder(objstore.join(root, d))[0]) for d in folders}
     nested = {name: paths for name, paths in nested.items() if paths}
     if not nested:
         raise ArchiveError(f"{root}: no scans ({', '.join(SCAN_SUFFIXES)}) in the folder or its subfolders")

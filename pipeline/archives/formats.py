@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline import objstore
 from pipeline.archives.base import ArchiveError
 from schemas.scan import Scan
 
@@ -52,13 +53,29 @@ def content_hash(data: bytes) -> str:
 
 
 def read_bytes(path: str | Path) -> bytes:
-    """A file's bytes; ArchiveError when it is missing or unreadable."""
+    """A file's or bucket object's bytes; ArchiveError naming it when it is missing, denied or unreadable.
+
+    A store that stays unreachable through the retries raises ``objstore.ObjectStoreUnavailableError``
+    instead: that is no fault of the scan, and the job retries the shard.
+    """
     try:
-        return Path(path).read_bytes()
-    except FileNotFoundError:
-        raise ArchiveError(f"{path}: file not found") from None
+        return objstore.read_bytes(path)
+    except FileNotFoundError as e:
+        detail = str(e) if objstore.is_remote(path) else f"{path}: file not found"
+        raise ArchiveError(detail) from None
+    except objstore.ObjectIOError as e:
+        raise ArchiveError(str(e)) from None
     except OSError as e:
         raise ArchiveError(f"{path}: cannot read ({e.strerror})") from None
+
+
+def list_folder(path: str | Path) -> tuple[list[str], list[str]]:
+    """(file names, subfolder names) of a folder or bucket prefix, one listing; ArchiveError when it is none."""
+    try:
+        return objstore.list_dir(path)
+    except (FileNotFoundError, NotADirectoryError, objstore.ObjectIOError) as e:
+        detail = str(e) if objstore.is_remote(path) else f"{path}: no such folder"
+        raise ArchiveError(detail) from None
 
 
 def read_text(path: str | Path) -> str:

@@ -10,18 +10,23 @@ Layout (any subset of frames may be present, as after a partial download)::
 
 Poses are turned into LiDAR poses ``T_world_sensor = inv(Tr) @ P @ Tr``: the world is the LiDAR frame of the
 frame whose camera pose is the identity (frame 0 in KITTI's files).
+
+ROOT may be a bucket URI (``s3://lidar/kitti``): each folder is listed once per archive (one paginated request
+per sequence's ``velodyne/`` and ``labels/``, not one per scan) and scans are then read by key.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from pipeline.archives.base import ArchiveError, register_archive
+from pipeline import objstore
+from pipeline.archives.base import ArchiveError, archive_root, register_archive
 from pipeline.archives.formats import (
     bin_from_bytes,
     build_scan,
+    list_folder,
     read_bytes,
     read_kitti_calib,
     read_kitti_poses,
@@ -51,19 +56,20 @@ class KittiArchive:
     train_start_every = 11
     train_max_distance_m: float | None = None
 
-    def __init__(self, root: Path, *, labels: bool = True) -> None:
-        self.root = Path(root)
+    def __init__(self, root: str | Path, *, labels: bool = True) -> None:
+        self.root = archive_root(root)
         self.labels = labels
-        self._sequences_dir = self.root / "sequences"
-        if not self._sequences_dir.is_dir():
-            raise ArchiveError(f"{self._sequences_dir}: not a folder; a KITTI archive holds sequences/NN/velodyne/")
+        self._sequences_dir = objstore.join(self.root, "sequences")
+        try:
+            _, self._sequence_names = list_folder(self._sequences_dir)
+        except ArchiveError as error:
+            raise ArchiveError(f"{error}; a KITTI archive holds sequences/NN/velodyne/") from None
+        self._listings: dict[str, tuple[list[str], list[str]]] = {}  # folder -> (files, subfolders), listed once
         self._indices: dict[str, SequenceIndex] = {}
 
     def sequences(self, split: str | None = None) -> list[str]:
         """Sequences with at least one scan on disk, optionally only those of "train", "val" or "test"."""
-        present = sorted(
-            d.name for d in self._sequences_dir.iterdir() if d.is_dir() and any((d / "velodyne").glob("*.bin"))
-        )
+        present = [s for s in self._sequence_names if any(n.endswith(".bin") for n in self._velodyne_files(s))]
         if split is None:
             return present
         if split not in SPLITS:
@@ -80,7 +86,7 @@ class KittiArchive:
         """Read one scan with its labels (when present and enabled), pose and timestamp."""
         index = self.index(sequence)
         i = int(np.searchsorted(index.frames, frame))
-        path = self._sequence_dir(sequence) / "velodyne" / f"{frame:06d}.bin"
+        path = objstore.join(self._sequence_dir(sequence), "velodyne", f"{frame:06d}.bin")
         if i >= len(index.frames) or index.frames[i] != frame:
             raise ArchiveError(f"{path}: frame {frame} is not on disk ({len(index.frames)} frames present)")
         data = read_bytes(path)
@@ -90,37 +96,58 @@ class KittiArchive:
         timestamp_s = None if index.timestamps_s is None else float(index.timestamps_s[i])
         return build_scan(sequence, frame, data, path, cloud[:, :3], cloud[:, 3], T_world_sensor, labels, timestamp_s)
 
-    def _sequence_dir(self, sequence: str) -> Path:
-        seq_dir = self._sequences_dir / sequence
-        if not (seq_dir / "velodyne").is_dir():
-            raise ArchiveError(f"{seq_dir / 'velodyne'}: no such folder; sequences present: {self.sequences()}")
+    def _listing(self, folder: str) -> tuple[list[str], list[str]]:
+        """(files, subfolders) of a folder, listed once per archive; empty when it does not exist."""
+        if folder not in self._listings:
+            try:
+                self._listings[folder] = list_folder(folder)
+            except ArchiveError:
+                self._listings[folder] = ([], [])
+        return self._listings[folder]
+
+    def _velodyne_files(self, sequence: str) -> list[str]:
+        return self._listing(objstore.join(self._sequences_dir, sequence, "velodyne"))[0]
+
+    def _sequence_dir(self, sequence: str) -> str:
+        seq_dir = objstore.join(self._sequences_dir, sequence)
+        if sequence not in self._sequence_names or "velodyne" not in self._listing(seq_dir)[1]:
+            velodyne = objstore.join(seq_dir, "velodyne")
+            raise ArchiveError(f"{velodyne}: no such folder; sequences present: {self.sequences()}")
         return seq_dir
 
     def _build_index(self, sequence: str) -> SequenceIndex:
         seq_dir = self._sequence_dir(sequence)
-        frames = _frames_on_disk(seq_dir / "velodyne")
+        frames = _frame_numbers(objstore.join(seq_dir, "velodyne"), self._velodyne_files(sequence))
         T_world_sensor = None
         poses_path = self._poses_path(sequence)
         if poses_path is not None:
-            T_cam0_velo = read_kitti_calib(seq_dir / "calib.txt")
+            T_cam0_velo = read_kitti_calib(objstore.join(seq_dir, "calib.txt"))
             T_world_cam0 = _rows_of_frames(read_kitti_poses(poses_path), frames, poses_path)
             T_world_sensor = lidar_poses(T_world_cam0, T_cam0_velo)
-        times_path = seq_dir / "times.txt"
-        timestamps = _rows_of_frames(read_kitti_times(times_path), frames, times_path) if times_path.is_file() else None
+        if self.labels:
+            self._listing(objstore.join(seq_dir, "labels"))  # with the index, so that loads only read by key
+        timestamps = None
+        if "times.txt" in self._listing(seq_dir)[0]:
+            times_path = objstore.join(seq_dir, "times.txt")
+            timestamps = _rows_of_frames(read_kitti_times(times_path), frames, times_path)
         return SequenceIndex(sequence, frames, T_world_sensor, timestamps)
 
-    def _poses_path(self, sequence: str) -> Path | None:
+    def _poses_path(self, sequence: str) -> str | None:
         """KITTI's ``poses/NN.txt`` if present, else SemanticKITTI's ``sequences/NN/poses.txt``, else None."""
-        for path in (self.root / "poses" / f"{sequence}.txt", self._sequences_dir / sequence / "poses.txt"):
-            if path.is_file():
-                return path
+        for folder, name in (
+            (objstore.join(self.root, "poses"), f"{sequence}.txt"),
+            (self._sequence_dir(sequence), "poses.txt"),
+        ):
+            if name in self._listing(folder)[0]:
+                return objstore.join(folder, name)
         return None
 
     def _labels(self, sequence: str, frame: int, n_points: int) -> np.ndarray | None:
-        path = self._sequences_dir / sequence / "labels" / f"{frame:06d}.label"
-        if not self.labels or not path.is_file():
+        labels_dir = objstore.join(self._sequences_dir, sequence, "labels")
+        name = f"{frame:06d}.label"
+        if not self.labels or name not in self._listing(labels_dir)[0]:
             return None
-        return raw_to_train(read_label(path, n_points))
+        return raw_to_train(read_label(objstore.join(labels_dir, name), n_points))
 
 
 def lidar_poses(T_world_cam0: np.ndarray, T_cam0_velo: np.ndarray) -> np.ndarray:
@@ -128,17 +155,21 @@ def lidar_poses(T_world_cam0: np.ndarray, T_cam0_velo: np.ndarray) -> np.ndarray
     return invert(T_cam0_velo) @ T_world_cam0 @ T_cam0_velo
 
 
-def _frames_on_disk(velodyne_dir: Path) -> np.ndarray:
-    """(F,) int64 ascending frame numbers of ``XXXXXX.bin`` files; other ``.bin`` names are an error."""
+def _frame_numbers(velodyne_dir: str, names: list[str]) -> np.ndarray:
+    """(F,) int64 ascending frame numbers of the ``XXXXXX.bin`` names; other ``.bin`` names are an error."""
     frames = []
-    for path in velodyne_dir.glob("*.bin"):
-        if not (path.stem.isdigit() and path.stem == f"{int(path.stem):06d}"):
+    for name in names:
+        stem = PurePosixPath(name).stem
+        if not name.endswith(".bin"):
+            continue
+        if not (stem.isdigit() and stem == f"{int(stem):06d}"):
+            path = objstore.join(velodyne_dir, name)
             raise ArchiveError(f"{path}: KITTI scans are named by six-digit frame number, e.g. 000042.bin")
-        frames.append(int(path.stem))
+        frames.append(int(stem))
     return np.array(sorted(frames), dtype=np.int64)
 
 
-def _rows_of_frames(rows: np.ndarray, frames: np.ndarray, path: Path) -> np.ndarray:
+def _rows_of_frames(rows: np.ndarray, frames: np.ndarray, path: str | Path) -> np.ndarray:
     """The rows of a per-frame file (line i = frame i) for the frames present; too few lines is an error."""
     if len(frames) and frames[-1] >= len(rows):
         raise ArchiveError(

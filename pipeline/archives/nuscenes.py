@@ -8,7 +8,8 @@ Layout::
 
 Sequences are scene names; frame k is the scene's k-th LIDAR_TOP key frame by timestamp (2 Hz), counted over
 the tables, so frame numbers stay the same when only some point files are on disk.
-T_world_sensor = ego_pose @ calibrated_sensor (quaternions are w, x, y, z).
+T_world_sensor = ego_pose @ calibrated_sensor (quaternions are w, x, y, z). ROOT may be a bucket URI: the
+tables are read once, each point folder is listed once, and sweeps are read by key.
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.archives.base import ArchiveError, register_archive
+from pipeline import objstore
+from pipeline.archives.base import ArchiveError, archive_root, register_archive
 from pipeline.archives.formats import (
     bin_from_bytes,
     build_scan,
+    list_folder,
     pose_matrices,
     read_bytes,
     read_text,
@@ -58,13 +61,16 @@ class NuScenesArchive:
     train_start_every = 8
     train_max_distance_m: float | None = 100.0
 
-    def __init__(self, root: Path, *, version: str | None = None, split_file: str | Path | None = None) -> None:
-        self.root = Path(root)
-        self.tables_dir = self.root / (version or _single_version(self.root))
-        if not self.tables_dir.is_dir():
+    def __init__(self, root: str | Path, *, version: str | None = None, split_file: str | Path | None = None) -> None:
+        self.root = archive_root(root)
+        root_files, root_folders = list_folder(self.root)
+        tables = version or _single_version(self.root, root_folders)
+        self.tables_dir = objstore.join(self.root, tables)
+        if tables not in root_folders:
             raise ArchiveError(f"{self.tables_dir}: no such table folder (version={version!r})")
-        self.split_file = None if split_file is None else Path(split_file)
-        self._listings: dict[Path, frozenset[str]] = {}
+        self.split_file = None if split_file is None else str(split_file)
+        self._has_splits_json = "splits.json" in root_files
+        self._listings: dict[str, frozenset[str]] = {}
         self._indices: dict[str, SequenceIndex] = {}
 
     @cached_property
@@ -77,14 +83,14 @@ class NuScenesArchive:
         """Split name -> scene names, from ``split_file``, ROOT/splits.json or nuscenes-devkit."""
         if self.split_file is not None:
             return _read_splits(self.split_file)
-        if (self.root / "splits.json").is_file():
-            return _read_splits(self.root / "splits.json")
+        if self._has_splits_json:
+            return _read_splits(objstore.join(self.root, "splits.json"))
         try:
             from nuscenes.utils.splits import create_splits_scenes
         except ImportError:
             raise ArchiveError(
                 f"{self.root}: no nuScenes split definition; pass split_file=<JSON {{split: [scene names]}}>, "
-                f"add {self.root / 'splits.json'}, or install nuscenes-devkit"
+                f"add {objstore.join(self.root, 'splits.json')}, or install nuscenes-devkit"
             ) from None
         return {name: list(scenes) for name, scenes in create_splits_scenes().items()}
 
@@ -107,7 +113,7 @@ class NuScenesArchive:
     def load(self, sequence: str, frame: int) -> Scan:
         """Read one key frame's LIDAR_TOP sweep."""
         key_frame = self._key_frame(sequence, frame)
-        path = self.root / key_frame.filename
+        path = objstore.join(self.root, key_frame.filename)
         data = read_bytes(path)
         cloud = bin_from_bytes(data, BIN_FIELDS, path)  # (N, 5) float32
         return build_scan(
@@ -123,7 +129,7 @@ class NuScenesArchive:
 
     def _scene(self, sequence: str) -> list[KeyFrame]:
         if sequence not in self.key_frames:
-            raise ArchiveError(f"{self.tables_dir / 'scene.json'}: no scene named {sequence!r}")
+            raise ArchiveError(f"{objstore.join(self.tables_dir, 'scene.json')}: no scene named {sequence!r}")
         return self.key_frames[sequence]
 
     def _key_frame(self, sequence: str, frame: int) -> KeyFrame:
@@ -141,23 +147,27 @@ class NuScenesArchive:
 
     def _on_disk(self, filename: str) -> bool:
         """Whether a file exists, from one listing per folder (cheaper than a stat per key frame)."""
-        path = self.root / filename
-        if path.parent not in self._listings:
-            names = [p.name for p in path.parent.iterdir()] if path.parent.is_dir() else []
-            self._listings[path.parent] = frozenset(names)
-        return path.name in self._listings[path.parent]
+        path = objstore.join(self.root, filename)
+        folder = objstore.parent(path)
+        if folder not in self._listings:
+            try:
+                names = list_folder(folder)[0]
+            except ArchiveError:
+                names = []
+            self._listings[folder] = frozenset(names)
+        return objstore.name(path) in self._listings[folder]
 
 
-def _single_version(root: Path) -> str:
-    versions = sorted(p.name for p in root.glob("v1.0-*") if p.is_dir())
+def _single_version(root: str, folders: list[str]) -> str:
+    versions = sorted(name for name in folders if name.startswith("v1.0-"))
     if len(versions) != 1:
         found = ", ".join(versions) if versions else "none"
         raise ArchiveError(f"{root}: expected one v1.0-* table folder, found {found}; pass version=<folder name>")
     return versions[0]
 
 
-def _table(tables_dir: Path, name: str) -> list[dict[str, Any]]:
-    path = tables_dir / f"{name}.json"
+def _table(tables_dir: str, name: str) -> list[dict[str, Any]]:
+    path = objstore.join(tables_dir, f"{name}.json")
     try:
         rows = json.loads(read_text(path))
     except json.JSONDecodeError as e:
@@ -167,7 +177,7 @@ def _table(tables_dir: Path, name: str) -> list[dict[str, Any]]:
     return rows
 
 
-def _poses_by_token(rows: list[dict[str, Any]], path: Path) -> dict[str, np.ndarray]:
+def _poses_by_token(rows: list[dict[str, Any]], path: str) -> dict[str, np.ndarray]:
     """Records with ``rotation`` (w, x, y, z) and ``translation`` -> token -> (4, 4) float64."""
     if not rows:
         return {}
@@ -177,7 +187,7 @@ def _poses_by_token(rows: list[dict[str, Any]], path: Path) -> dict[str, np.ndar
     return {r["token"]: T[i] for i, r in enumerate(rows)}
 
 
-def _load_key_frames(tables_dir: Path) -> dict[str, list[KeyFrame]]:
+def _load_key_frames(tables_dir: str) -> dict[str, list[KeyFrame]]:
     """Read each table once and keep only what the LIDAR_TOP key frames need."""
     try:
         return _key_frames_from_tables(tables_dir)
@@ -187,10 +197,10 @@ def _load_key_frames(tables_dir: Path) -> dict[str, list[KeyFrame]]:
         raise ArchiveError(f"{tables_dir}: malformed nuScenes tables ({type(e).__name__}: {e})") from None
 
 
-def _key_frames_from_tables(tables_dir: Path) -> dict[str, list[KeyFrame]]:
+def _key_frames_from_tables(tables_dir: str) -> dict[str, list[KeyFrame]]:
     lidar_sensors = {r["token"] for r in _table(tables_dir, "sensor") if r["channel"] == LIDAR_CHANNEL}
     calibrations = [r for r in _table(tables_dir, "calibrated_sensor") if r["sensor_token"] in lidar_sensors]
-    T_ego_sensor = _poses_by_token(calibrations, tables_dir / "calibrated_sensor.json")
+    T_ego_sensor = _poses_by_token(calibrations, objstore.join(tables_dir, "calibrated_sensor.json"))
     lidar_rows = [
         r
         for r in _table(tables_dir, "sample_data")
@@ -198,7 +208,7 @@ def _key_frames_from_tables(tables_dir: Path) -> dict[str, list[KeyFrame]]:
     ]
     ego_tokens = {r["ego_pose_token"] for r in lidar_rows}
     ego_rows = [r for r in _table(tables_dir, "ego_pose") if r["token"] in ego_tokens]
-    T_world_ego = _poses_by_token(ego_rows, tables_dir / "ego_pose.json")
+    T_world_ego = _poses_by_token(ego_rows, objstore.join(tables_dir, "ego_pose.json"))
     scene_of_sample = {r["token"]: r["scene_token"] for r in _table(tables_dir, "sample")}
     scene_names = {r["token"]: r["name"] for r in _table(tables_dir, "scene")}
     key_frames: dict[str, list[KeyFrame]] = {name: [] for name in scene_names.values()}
@@ -211,7 +221,7 @@ def _key_frames_from_tables(tables_dir: Path) -> dict[str, list[KeyFrame]]:
     return key_frames
 
 
-def _read_splits(path: Path) -> dict[str, list[str]]:
+def _read_splits(path: str) -> dict[str, list[str]]:
     try:
         splits = json.loads(read_text(path))
     except json.JSONDecodeError as e:

@@ -159,7 +159,7 @@ def test_unknown_sequence_and_missing_root(tmp_path: Path) -> None:
     _make_kitti(tmp_path, [0], n_poses=None)
     with pytest.raises(ArchiveError, match=r"sequences/07/velodyne: no such folder; sequences present: \['00'\]"):
         KittiArchive(tmp_path).index("07")
-    with pytest.raises(ArchiveError, match="not a folder"):
+    with pytest.raises(ArchiveError, match="sequences: no such folder"):
         KittiArchive(tmp_path / "elsewhere")
 
 
