@@ -8,8 +8,8 @@ returns credentials: errors name the URI and the cause only.
 
 Errors, the same for every backend:
 
-- ``FileNotFoundError``: no such object, folder or bucket (the message names the URI);
-- ``ObjectIOError`` (a ValueError): a deterministic refusal, e.g. access denied or an invalid bucket name;
+- ``FileNotFoundError``: no such object or folder (the message names the URI);
+- ``ObjectIOError`` (a ValueError): a deterministic refusal: no such bucket, access denied, an invalid name;
 - ``ObjectStoreUnavailableError``: a transient failure (connection refused, timeout, throttling, 5xx) that
   outlasted ``attempts()`` tries with exponential backoff. It is neither an OSError nor a ValueError, so code
   that turns bad input into failed rows lets it through, and the job driver retries the whole shard.
@@ -283,10 +283,10 @@ def _transient(error: BaseException) -> bool:
 
 def _deterministic(uri: str, what: str, error: Exception) -> Exception:
     if isinstance(error, FileNotFoundError):
-        cause = str(error)
+        if "bucket" in str(error).lower():  # the whole bucket is missing: a refusal, not an absent object
+            return ObjectIOError(f"{uri}: {what} failed ({error})")
         missing = "no such folder (no objects below it)" if what == "list" else "no such object"
-        detail = cause if "bucket" in cause.lower() else missing
-        return FileNotFoundError(f"{uri}: {detail}")
+        return FileNotFoundError(f"{uri}: {missing}")
     if isinstance(error, FileExistsError):
         return FileExistsError(f"{uri}: already exists")
     if isinstance(error, PermissionError):

@@ -124,17 +124,19 @@ def jobs(
 
 @store_app.command("stats")
 def store_stats(
-    store: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="the store folder")],
+    store: Annotated[str, typer.Argument(help="the store: a folder, or a bucket URI (s3://bucket/labels)")],
     epoch: Annotated[int, typer.Option(min=0, help="committed epoch")],
     as_json: Annotated[bool, typer.Option("--json", help="print the statistics as JSON")] = False,
     failed_limit: Annotated[int, typer.Option(min=0, help="failed pairs to list")] = 20,
 ) -> None:
     """Counts by status and distance bin, quantiles of inlier ratio and AR, failed pairs of one epoch."""
+    from pipeline import objstore
     from service.stores import StoreNotFound, epoch_stats
 
-    path = store.resolve()
+    if not objstore.is_remote(store) and not Path(store).is_dir():
+        raise typer.BadParameter(f"{store}: no such folder", param_hint="STORE")
     try:
-        stats = epoch_stats(path, str(store), epoch, failed_limit)
+        stats = epoch_stats(objstore.normalize(store), store, epoch, failed_limit)
     except StoreNotFound as error:
         raise typer.BadParameter(str(error), param_hint="STORE/--epoch") from None
     if as_json:

@@ -155,15 +155,18 @@ _cache: OrderedDict[tuple[str, int, str], EpochStats] = OrderedDict()
 _cache_lock = threading.Lock()
 
 
-def epoch_stats(path: Path, name: str, epoch: int, failed_limit: int = 100) -> EpochStats:
-    """The statistics of one committed epoch; StoreNotFound when the store or the epoch does not exist."""
-    from workers.store import StoreError, open_store
+def epoch_stats(path: Path | str, name: str, epoch: int, failed_limit: int = 100) -> EpochStats:
+    """The statistics of one committed epoch at a store path or bucket URI; StoreNotFound when the store or the
+    epoch does not exist (or the bucket refuses the request: the message says why)."""
+    from workers.store import StoreError, StoreNotFoundError, open_store
 
     try:
         store = open_store(str(path))
         epochs = store.epochs()
-    except StoreError:
+    except StoreNotFoundError:
         raise StoreNotFound(f"no label store {name!r}") from None
+    except (StoreError, FileNotFoundError, ValueError) as error:  # a missing bucket, a denied request
+        raise StoreNotFound(f"no label store {name!r}: {error}") from None
     if epoch not in epochs:
         raise StoreNotFound(f"store {name!r} has no committed epoch {epoch}; committed: {epochs}")
     key = (str(path), epoch, f"{failed_limit}:{_manifest_key(store, epoch)}")

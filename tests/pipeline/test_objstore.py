@@ -71,9 +71,9 @@ def test_uris(tmp_path: Path) -> None:
 
 
 def test_a_missing_bucket_is_named(s3_endpoint: str) -> None:
-    with pytest.raises(FileNotFoundError, match=r"s3://no-such-bucket-here/k: .*bucket does not exist"):
+    with pytest.raises(objstore.ObjectIOError, match=r"s3://no-such-bucket-here/k: read failed .*bucket does not"):
         objstore.read_bytes("s3://no-such-bucket-here/k")
-    with pytest.raises(FileNotFoundError, match="no-such-bucket-here"):
+    with pytest.raises(objstore.ObjectIOError, match="no-such-bucket-here"):
         objstore.write_bytes("s3://no-such-bucket-here/k", b"x")
 
 
