@@ -61,7 +61,7 @@ def _wait(client: httpx.Client, job_id: str, states: set[str], timeout_s: float 
 async def _burst(url: str, path: str, n: int) -> list[float]:
     """Latencies (ms) of ``n`` concurrent GETs of ``path``; raises on any non-200."""
     limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
-    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=120.0) as http:
+    async with httpx.AsyncClient(base_url=url, headers=AUTH, limits=limits, timeout=120.0) as http:
 
         async def one() -> float:
             start = time.perf_counter()

@@ -11,7 +11,8 @@ import hashlib
 import json
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic.config import JsonDict
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelling", "cancelled"]
 TERMINAL_STATES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
@@ -48,28 +49,39 @@ class SegmenterSpec(BaseModel):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+# The caesar labeler's rule in the JSON schema too (what OpenAPI clients and fuzzers read): segmenter required.
+_CAESAR_NEEDS_A_SEGMENTER: JsonDict = {
+    "if": {"properties": {"labeler": {"const": "caesar"}}},
+    "then": {"required": ["segmenter"], "properties": {"segmenter": {"type": "object"}}},
+}
+
+
 class JobSpec(BaseModel):
     """One labeling job: (archive, pairs, teacher, segmenter, labeler config, store, epoch)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=_CAESAR_NEEDS_A_SEGMENTER)
     dataset: Literal["kitti", "nuscenes", "folder"] = "kitti"
     archive_root: str = Field(..., min_length=1, description="root of the archive (under a configured data root)")
     pairs: PairSelection = PairSelection()
     teacher: TeacherSpec
-    segmenter: SegmenterSpec | None = Field(None, description="F_sem; required by the caesar labeler")
-    labeler: Literal["nn", "eyoc", "caesar"] = "caesar"
+    labeler: Literal["nn", "eyoc", "caesar"] = "caesar"  # before segmenter: its validator reads the labeler
+    segmenter: SegmenterSpec | None = Field(
+        None, validate_default=True, description="F_sem; required by the caesar labeler"
+    )
     labeler_options: dict[str, Any] = Field(default_factory=dict, description="LabelerConfig fields to override")
     store: str = Field(..., min_length=1, description="label store path or URI")
     epoch: int = Field(0, ge=0, le=100_000)
     shard_size: int = Field(8, ge=1, le=10_000, description="pairs per shard (one Ray task)")
     max_retries: int = Field(3, ge=0, le=20, description="retries of a shard after a transient failure")
-    device: str = Field("cpu", description="torch device of the labeler actors ('cpu', 'cuda', 'cuda:0')")
+    device: str = Field(
+        "cpu", pattern=r"^(cpu|cuda(:[0-9]+)?)$", description="torch device of the labeler actors ('cpu', 'cuda:0')"
+    )
 
-    @field_validator("device")
+    @field_validator("segmenter")
     @classmethod
-    def _device(cls, value: str) -> str:
-        if value != "cpu" and not value.startswith("cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {value!r}")
+    def _segmenter(cls, value: SegmenterSpec | None, info: ValidationInfo) -> SegmenterSpec | None:
+        if value is None and info.data.get("labeler") == "caesar":
+            raise ValueError("the caesar labeler needs a segmenter (F_sem); give segmenter.name")
         return value
 
     def spec_hash(self) -> str:

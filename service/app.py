@@ -14,6 +14,7 @@ from fastapi import FastAPI
 
 from schemas.jobs import JobProgress, JobSpec
 from service.api.deps import ServiceContext, guarded
+from service.api.errors import MethodNotAllowed
 from service.api.metrics import LatencyMiddleware, ServiceMetrics
 from service.api.routes import jobs, stores, system
 from service.api.validation import SpecError, spec_error_response
@@ -69,14 +70,15 @@ def create_app(settings: Settings, run_job: RunJob | None = None) -> FastAPI:
         version=system.API_VERSION,
         description="Pseudo-label jobs (CAESAR) on Ray, and the label stores they write.",
         lifespan=lifespan,
+        generate_unique_id_function=lambda route: route.name,  # operationId = the route function's name
     )
     app.state.caesar = ServiceContext(settings, table, runner, metrics)
     app.add_exception_handler(SpecError, spec_error_response)
     writes = guarded(settings.auth_enabled)
     reads = guarded(settings.auth_enabled and settings.read_auth)
-    app.include_router(jobs.write_router, **writes)
-    app.include_router(jobs.read_router, **reads)
-    app.include_router(stores.router, **reads)
-    app.include_router(system.router)
+    routers = [(jobs.write_router, writes), (jobs.read_router, reads), (stores.router, reads), (system.router, {})]
+    for router, guard in routers:
+        app.include_router(router, **guard)
+    app.add_exception_handler(405, MethodNotAllowed([router for router, _ in routers]))
     app.add_middleware(LatencyMiddleware, histogram=metrics.latency)
     return app

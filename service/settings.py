@@ -47,7 +47,7 @@ class Settings(BaseModel):
     job_db: Path = Field(..., description="the service's DuckDB job table (one writer: this process)")
     token: str | None = Field(None, min_length=8, description="bearer token of the mutating routes")
     no_auth: bool = Field(False, description="allow running without a token (local development only)")
-    read_auth: bool = Field(False, description="whether the read routes need the token too")
+    read_auth: bool = Field(True, description="whether the read routes need the token too (0 opens them)")
     ray_address: str = Field("local", description="'local' starts a Ray on this machine; 'host:port' joins one")
     ray_num_cpus: int | None = Field(None, ge=1, description="CPUs of a local Ray")
     ray_object_store_memory: int | None = Field(None, ge=78_643_200, description="object store bytes of a local Ray")

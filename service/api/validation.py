@@ -62,8 +62,6 @@ def _check_labeler(spec: JobSpec) -> None:
         labeler_config(spec.labeler, spec.labeler_options)
     except LabelerOptionsError as error:
         raise SpecError("labeler" if spec.labeler not in LABELERS else "labeler_options", str(error)) from None
-    if spec.labeler == "caesar" and spec.segmenter is None:
-        raise SpecError("segmenter", "the caesar labeler needs a segmenter (F_sem); give segmenter.name")
 
 
 def _check_archive(spec: JobSpec, root: Path) -> None:

@@ -96,7 +96,7 @@ def driver() -> FakeDriver:
 
 @pytest.fixture
 def client(roots: dict[str, Path], driver: FakeDriver) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings(roots), run_job=driver)) as test_client:
+    with TestClient(create_app(make_settings(roots), run_job=driver), headers=AUTH) as test_client:
         yield test_client
     driver.release.set()
 
@@ -136,6 +136,8 @@ def test_settings_from_env(tmp_path: Path) -> None:
     }
     settings = Settings.from_env(env)
     assert settings.data_roots == (tmp_path / "a", tmp_path / "b") and settings.read_auth
+    assert Settings.from_env({k: v for k, v in env.items() if k != "CAESAR_READ_AUTH"}).read_auth  # the default
+    assert not Settings.from_env(env | {"CAESAR_READ_AUTH": "0"}).read_auth
     assert settings.max_shard_size == 32 and settings.ray_address == "local"
     with pytest.raises(SettingsError, match="CAESAR_MAX_SHARD_SIZE"):
         Settings.from_env(env | {"CAESAR_MAX_SHARD_SIZE": "lots"})
@@ -158,24 +160,79 @@ def test_health_docs_and_openapi(client: TestClient) -> None:
     assert "/stores/{name}/epochs/{epoch}/stats" in spec["paths"]
 
 
+def test_the_document_links_a_job_to_its_routes_and_the_stores_to_the_stats(client: TestClient) -> None:
+    paths = client.get("/openapi.json").json()["paths"]
+    operations = {op["operationId"] for ops in paths.values() for op in ops.values()}
+    for status in ("201", "200"):
+        links = paths["/jobs"]["post"]["responses"][status]["links"]
+        assert {link["operationId"] for link in links.values()} == {"get_job", "job_events", "cancel_job"}
+        assert all(link["parameters"] == {"job_id": "$response.body#/id"} for link in links.values())
+    (stats,) = paths["/stores"]["get"]["responses"]["200"]["links"].values()
+    assert stats["operationId"] == "get_epoch_stats" and set(stats["parameters"]) == {"name", "epoch"}
+    assert operations >= {"get_job", "job_events", "cancel_job", "get_epoch_stats"}
+
+
+def test_an_unsupported_method_lists_every_method_of_the_path(client: TestClient) -> None:
+    response = client.delete("/jobs")
+    assert response.status_code == 405 and set(response.headers["allow"].split(", ")) >= {"GET", "POST"}
+
+
 # -- auth --------------------------------------------------------------------------------------------------------
-def test_mutating_routes_need_the_token(client: TestClient) -> None:
-    missing = client.post("/jobs", json=job_body())
-    assert missing.status_code == 401 and missing.headers["www-authenticate"] == "Bearer"
-    wrong = client.post("/jobs", json=job_body(), headers={"Authorization": "Bearer not-the-token"})
-    assert wrong.status_code == 403
-    assert client.post("/jobs", json=job_body(), headers={"Authorization": f"Basic {TOKEN}"}).status_code == 401
-    assert client.post("/jobs/abc/cancel").status_code == 401
-    assert client.post("/jobs/abc/cancel", headers={"Authorization": "Bearer nope-nope"}).status_code == 403
-    assert client.get("/jobs").status_code == 200  # read routes are open by default
+GUARDED = [
+    ("POST", "/jobs"),
+    ("POST", "/jobs/abc/cancel"),
+    ("GET", "/jobs"),
+    ("GET", "/jobs/abc"),
+    ("GET", "/jobs/abc/events"),
+    ("GET", "/stores"),
+    ("GET", "/stores/s1/epochs/0/stats"),
+]
 
 
-def test_read_routes_can_require_the_token(roots: dict[str, Path], driver: FakeDriver) -> None:
-    with TestClient(create_app(make_settings(roots, read_auth=True), run_job=driver)) as client:
-        assert client.get("/jobs").status_code == 401
-        assert client.get("/stores", headers={"Authorization": "Bearer wrong-token"}).status_code == 403
-        assert client.get("/jobs", headers=AUTH).status_code == 200
-        assert client.get("/healthz").status_code == 200  # probes stay open
+def security_by_route(client: TestClient) -> dict[tuple[str, str], bool]:
+    """(method, path) -> whether the document declares the bearer token (and its 401 / 403) there."""
+    found = {}
+    for path, operations in client.get("/openapi.json").json()["paths"].items():
+        for method, operation in operations.items():
+            declared = operation.get("security") == [{"HTTPBearer": []}]
+            assert declared == ({"401", "403"} <= set(operation["responses"])), (method, path)
+            found[(method.upper(), path)] = declared
+    return found
+
+
+def test_every_route_but_the_probes_needs_the_token_by_default(client: TestClient) -> None:
+    bare = TestClient(client.app)  # no Authorization header
+    for method, path in GUARDED:
+        missing = bare.request(method, path, json=job_body() if path == "/jobs" else None)
+        assert missing.status_code == 401 and missing.headers["www-authenticate"] == "Bearer", (method, path)
+        wrong = bare.request(method, path, headers={"Authorization": "Bearer not-the-token"})
+        assert wrong.status_code == 403, (method, path)
+        assert bare.request(method, path, headers={"Authorization": f"Basic {TOKEN}"}).status_code == 401
+    assert bare.get("/healthz").status_code == 200 and bare.get("/metrics").status_code == 200
+    declared = security_by_route(client)
+    assert not declared.pop(("GET", "/healthz")) and not declared.pop(("GET", "/metrics"))
+    assert all(declared.values()), declared
+
+
+def test_read_auth_off_opens_the_read_routes_and_the_document_says_so(
+    roots: dict[str, Path], driver: FakeDriver
+) -> None:
+    with TestClient(create_app(make_settings(roots, read_auth=False), run_job=driver)) as bare:
+        assert bare.get("/jobs").status_code == 200 and bare.get("/stores").status_code == 200
+        assert bare.get("/jobs/abc").status_code == 404
+        assert bare.post("/jobs", json=job_body()).status_code == 401
+        declared = security_by_route(bare)
+    assert {route for route, guarded in declared.items() if guarded} == {
+        ("POST", "/jobs"),
+        ("POST", "/jobs/{job_id}/cancel"),
+    }
+
+
+def test_without_a_token_nothing_is_guarded_or_declared(roots: dict[str, Path], driver: FakeDriver) -> None:
+    with TestClient(create_app(make_settings(roots, token=None, no_auth=True), run_job=driver)) as bare:
+        assert bare.get("/jobs").status_code == 200
+        assert bare.post("/jobs", json=job_body()).status_code == 201
+        assert not any(security_by_route(bare).values())
 
 
 # -- validation --------------------------------------------------------------------------------------------------
@@ -207,7 +264,7 @@ BAD_SPECS: list[tuple[str, dict[str, Any], str]] = [
 
 @pytest.mark.parametrize("case, change, field", BAD_SPECS, ids=[c[0] for c in BAD_SPECS])
 def test_bad_specs_are_422_naming_the_field(client: TestClient, case: str, change: dict[str, Any], field: str) -> None:
-    response = client.post("/jobs", json=job_body(**change), headers=AUTH)
+    response = client.post("/jobs", json=job_body(**change))
     assert response.status_code == 422, response.text
     locations = [loc for error in response.json()["detail"] for loc in error["loc"]]
     assert field in locations, (case, response.json())
@@ -215,17 +272,28 @@ def test_bad_specs_are_422_naming_the_field(client: TestClient, case: str, chang
 
 
 def test_missing_body_and_bad_idempotency_key_are_422(client: TestClient) -> None:
-    assert client.post("/jobs", headers=AUTH).status_code == 422
-    assert (
-        client.post("/jobs", content=b"{not json", headers=AUTH | {"content-type": "application/json"}).status_code
-        == 422
-    )
-    bad_key = client.post("/jobs", json=job_body(), headers=AUTH | {"Idempotency-Key": "a b/c"})
-    assert bad_key.status_code == 422 and "Idempotency-Key" in bad_key.text
+    assert client.post("/jobs").status_code == 422
+    assert client.post("/jobs", content=b"{not json", headers={"content-type": "application/json"}).status_code == 422
+    bad_key = client.post("/jobs", json=job_body(), headers={"Idempotency-Key": "a b/c"})
+    assert bad_key.status_code == 422 and bad_key.json()["detail"][0]["loc"] == ["header", "Idempotency-Key"]
+
+
+def test_a_body_that_is_not_utf8_is_a_documented_400(client: TestClient) -> None:
+    response = client.post("/jobs", content=b'{"store": "\xff"}', headers={"content-type": "application/json"})
+    assert response.status_code == 400
+    assert "400" in client.get("/openapi.json").json()["paths"]["/jobs"]["post"]["responses"]
+
+
+def test_the_caesar_labeler_needs_a_segmenter_in_the_schema_too(client: TestClient) -> None:
+    refused = client.post("/jobs", json=job_body(labeler="caesar", segmenter=None))
+    assert refused.status_code == 422 and ["body", "segmenter"] in [e["loc"] for e in refused.json()["detail"]]
+    schema = client.get("/openapi.json").json()["components"]["schemas"]["JobSpec"]
+    assert schema["if"] == {"properties": {"labeler": {"const": "caesar"}}}
+    assert schema["then"]["required"] == ["segmenter"] and schema["then"]["properties"]["segmenter"]["type"] == "object"
 
 
 def test_paths_are_normalised_under_the_roots(client: TestClient, roots: dict[str, Path]) -> None:
-    response = client.post("/jobs", json=job_body(archive_root="kitti/./", store="nested/s1"), headers=AUTH)
+    response = client.post("/jobs", json=job_body(archive_root="kitti/./", store="nested/s1"))
     assert response.status_code == 201, response.text
     spec = response.json()["spec"]
     assert spec["archive_root"] == str((roots["archive"] / "kitti").resolve())
@@ -234,18 +302,18 @@ def test_paths_are_normalised_under_the_roots(client: TestClient, roots: dict[st
 
 # -- idempotency -------------------------------------------------------------------------------------------------
 def test_same_spec_returns_the_same_job(client: TestClient) -> None:
-    first = client.post("/jobs", json=job_body(), headers=AUTH)
-    second = client.post("/jobs", json=job_body(archive_root=str(Path("kitti"))), headers=AUTH)
+    first = client.post("/jobs", json=job_body())
+    second = client.post("/jobs", json=job_body(archive_root=str(Path("kitti"))))
     assert (first.status_code, second.status_code) == (201, 200)
     assert first.json()["id"] == second.json()["id"]
     assert first.headers["location"] == f"/jobs/{first.json()['id']}"
-    other = client.post("/jobs", json=job_body(epoch=1), headers=AUTH)
+    other = client.post("/jobs", json=job_body(epoch=1))
     assert other.status_code == 201 and other.json()["id"] != first.json()["id"]
 
 
 def test_idempotency_key_header(client: TestClient) -> None:
-    first = client.post("/jobs", json=job_body(), headers=AUTH | {"Idempotency-Key": "run-42"})
-    again = client.post("/jobs", json=job_body(epoch=3), headers=AUTH | {"Idempotency-Key": "run-42"})
+    first = client.post("/jobs", json=job_body(), headers={"Idempotency-Key": "run-42"})
+    again = client.post("/jobs", json=job_body(epoch=3), headers={"Idempotency-Key": "run-42"})
     assert (first.status_code, again.status_code) == (201, 200)
     assert again.json()["id"] == first.json()["id"] and again.json()["spec"]["epoch"] == 0
     assert first.json()["idempotency_key"] == "run-42"
@@ -253,7 +321,7 @@ def test_idempotency_key_header(client: TestClient) -> None:
 
 def test_concurrent_posts_with_one_key_create_one_job(client: TestClient) -> None:
     def post(_: int) -> tuple[int, str]:
-        response = client.post("/jobs", json=job_body(), headers=AUTH | {"Idempotency-Key": "concurrent"})
+        response = client.post("/jobs", json=job_body(), headers={"Idempotency-Key": "concurrent"})
         return response.status_code, response.json()["id"]
 
     with ThreadPoolExecutor(20) as pool:
@@ -280,7 +348,7 @@ def test_the_table_refuses_a_second_job_with_the_same_key(tmp_path: Path) -> Non
 
 # -- job life cycle, 404 and 409 ---------------------------------------------------------------------------------
 def test_a_job_runs_to_success_with_progress_and_events(client: TestClient) -> None:
-    job_id = client.post("/jobs", json=job_body(), headers=AUTH).json()["id"]
+    job_id = client.post("/jobs", json=job_body()).json()["id"]
     job = wait_state(client, job_id, {"succeeded"})
     assert job["pairs_done"] == job["pairs_total"] == 10 and job["shards"]["committed"] == 5
     assert job["pairs_per_second"] == 5.0 and job["eta_seconds"] is None and job["attempts"] == 1
@@ -295,38 +363,38 @@ def test_a_job_runs_to_success_with_progress_and_events(client: TestClient) -> N
 def test_unknown_job_is_404(client: TestClient) -> None:
     assert client.get("/jobs/nope").status_code == 404
     assert client.get("/jobs/nope/events").status_code == 404
-    assert client.post("/jobs/nope/cancel", headers=AUTH).status_code == 404
+    assert client.post("/jobs/nope/cancel").status_code == 404
     assert client.get("/jobs", params={"state": "sleeping"}).status_code == 422
 
 
 def test_cancel_of_a_finished_job_is_409(client: TestClient) -> None:
-    job_id = client.post("/jobs", json=job_body(), headers=AUTH).json()["id"]
+    job_id = client.post("/jobs", json=job_body()).json()["id"]
     wait_state(client, job_id, {"succeeded"})
-    response = client.post(f"/jobs/{job_id}/cancel", headers=AUTH)
+    response = client.post(f"/jobs/{job_id}/cancel")
     assert response.status_code == 409 and "succeeded" in response.json()["detail"]
 
 
 def test_cancel_of_a_running_job(roots: dict[str, Path]) -> None:
     driver = FakeDriver(block=True)
-    with TestClient(create_app(make_settings(roots), run_job=driver)) as client:
-        job_id = client.post("/jobs", json=job_body(), headers=AUTH).json()["id"]
+    with TestClient(create_app(make_settings(roots), run_job=driver), headers=AUTH) as client:
+        job_id = client.post("/jobs", json=job_body()).json()["id"]
         assert driver.started.wait(5)
         assert wait_state(client, job_id, {"running"})["pairs_done"] == 2  # the live progress
-        cancelling = client.post(f"/jobs/{job_id}/cancel", headers=AUTH)
+        cancelling = client.post(f"/jobs/{job_id}/cancel")
         assert cancelling.status_code == 200 and cancelling.json()["state"] in ("cancelling", "cancelled")
         assert wait_state(client, job_id, {"cancelled"})["cancel_requested"]
         kinds = [e["message"] for e in client.get(f"/jobs/{job_id}/events").json()["events"]]
         assert any(m.startswith("cancelling") for m in kinds) and "cancelled" in kinds
-        assert client.post(f"/jobs/{job_id}/cancel", headers=AUTH).status_code == 409
+        assert client.post(f"/jobs/{job_id}/cancel").status_code == 409
 
 
 def test_cancel_of_a_queued_job_is_immediate(roots: dict[str, Path]) -> None:
     driver = FakeDriver(block=True)
-    with TestClient(create_app(make_settings(roots), run_job=driver)) as client:
-        first = client.post("/jobs", json=job_body(), headers=AUTH).json()["id"]
-        queued = client.post("/jobs", json=job_body(epoch=1), headers=AUTH).json()["id"]
+    with TestClient(create_app(make_settings(roots), run_job=driver), headers=AUTH) as client:
+        first = client.post("/jobs", json=job_body()).json()["id"]
+        queued = client.post("/jobs", json=job_body(epoch=1)).json()["id"]
         assert driver.started.wait(5)
-        response = client.post(f"/jobs/{queued}/cancel", headers=AUTH)
+        response = client.post(f"/jobs/{queued}/cancel")
         assert response.status_code == 200 and response.json()["state"] == "cancelled"
         driver.release.set()
         wait_state(client, first, {"succeeded"})
@@ -336,8 +404,8 @@ def test_cancel_of_a_queued_job_is_immediate(roots: dict[str, Path]) -> None:
 def test_a_restarted_service_resumes_unfinished_jobs(roots: dict[str, Path]) -> None:
     settings = make_settings(roots)
     driver = FakeDriver(block=True)
-    with TestClient(create_app(settings, run_job=driver)) as client:
-        job_id = client.post("/jobs", json=job_body(), headers=AUTH).json()["id"]
+    with TestClient(create_app(settings, run_job=driver), headers=AUTH) as client:
+        job_id = client.post("/jobs", json=job_body()).json()["id"]
         assert driver.started.wait(5)
     # a graceful stop leaves it unfinished; a hard kill leaves it 'running': both resume
     table = JobTable(settings.job_db)
@@ -347,7 +415,7 @@ def test_a_restarted_service_resumes_unfinished_jobs(roots: dict[str, Path]) -> 
     table.update(cancelling, state="cancelling", cancel_requested=True)
     table.close()
     resumed = FakeDriver()
-    with TestClient(create_app(settings, run_job=resumed)) as client:
+    with TestClient(create_app(settings, run_job=resumed), headers=AUTH) as client:
         job = wait_state(client, job_id, {"succeeded"})
         assert job["attempts"] == 2 and resumed.calls == [job_id]
         assert client.get(f"/jobs/{cancelling}").json()["state"] == "cancelled"
@@ -359,8 +427,8 @@ def test_a_driver_exception_fails_the_job_with_the_error(roots: dict[str, Path])
     def broken(spec: JobSpec, job_id: str, **_: Any) -> JobProgress:
         raise ConnectionError("the Ray head is gone")
 
-    with TestClient(create_app(make_settings(roots), run_job=broken)) as client:
-        job_id = client.post("/jobs", json=job_body(), headers=AUTH).json()["id"]
+    with TestClient(create_app(make_settings(roots), run_job=broken), headers=AUTH) as client:
+        job_id = client.post("/jobs", json=job_body()).json()["id"]
         job = wait_state(client, job_id, {"failed"})
         assert "the Ray head is gone" in job["error"] and any("Ray head" in e for e in job["errors"])
 
@@ -384,7 +452,7 @@ def test_store_routes_without_stores(client: TestClient) -> None:
 
 
 def test_metrics_expose_jobs_pairs_and_latency(client: TestClient) -> None:
-    job_id = client.post("/jobs", json=job_body(), headers=AUTH).json()["id"]
+    job_id = client.post("/jobs", json=job_body()).json()["id"]
     wait_state(client, job_id, {"succeeded"})
     text = client.get("/metrics").text
     assert 'caesar_jobs{state="succeeded"} 1.0' in text and 'caesar_jobs{state="running"} 0.0' in text

@@ -10,11 +10,9 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -27,9 +25,7 @@ import pytest
 pytest.importorskip("workers.driver", reason="the Ray driver (workers/driver.py) is not there yet")
 pytest.importorskip("workers.cluster", reason="workers/cluster.py is not there yet")
 
-import schemathesis
-from hypothesis import HealthCheck, given, settings
-from schemathesis.checks import not_a_server_error
+from tests.service.live_server import free_socket, serving
 
 TOKEN = "e2e-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -44,13 +40,6 @@ class Server:
     url: str
     stores: Path
     job_db: Path
-
-
-def free_socket() -> socket.socket:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    return sock
 
 
 def job_body(store: str, max_pairs: int, teacher: str = "t0", **overrides: Any) -> dict[str, Any]:
@@ -97,8 +86,6 @@ def store_rows(path: Path, epoch: int = 0) -> tuple[int, int]:
 @pytest.fixture(scope="module")
 def server(ray_local: None, synthetic_archive: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     """The real app on uvicorn in a thread, on a free loopback port, driving jobs on the session's Ray."""
-    import uvicorn
-
     from service.app import create_app
     from service.settings import Settings
 
@@ -114,21 +101,8 @@ def server(ray_local: None, synthetic_archive: Path, tmp_path_factory: pytest.Te
         progress_interval_s=0.2,
     )
     (base / "stores").mkdir()
-    sock = free_socket()
-    port = sock.getsockname()[1]
-    config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
-    uvi = uvicorn.Server(config)
-    thread = threading.Thread(target=uvi.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while not uvi.started:
-        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
-        time.sleep(0.05)
-    yield Server(url, base / "stores", base / "jobs.duckdb")
-    uvi.should_exit = True
-    thread.join(60)
-    sock.close()
+    with serving(create_app(settings)) as url:
+        yield Server(url, base / "stores", base / "jobs.duckdb")
 
 
 @pytest.fixture
@@ -184,7 +158,7 @@ def test_200_concurrent_reads_while_a_job_runs_then_cancel(
 
     async def burst() -> list[tuple[int, float]]:
         limits = httpx.Limits(max_connections=200, max_keepalive_connections=200)
-        async with httpx.AsyncClient(base_url=server.url, limits=limits, timeout=60.0) as http:
+        async with httpx.AsyncClient(base_url=server.url, headers=AUTH, limits=limits, timeout=60.0) as http:
 
             async def one() -> tuple[int, float]:
                 start = time.perf_counter()
@@ -291,19 +265,3 @@ def test_a_killed_service_resumes_the_job_on_restart(synthetic_archive: Path, tm
         assert store_rows(stores / "killed") == (16, 16)
     finally:
         stop_group(proc, signal.SIGTERM)
-
-
-# -- fuzzing the OpenAPI schema: no 5xx ---------------------------------------------------------------------------
-def test_the_api_answers_no_5xx(server: Server) -> None:
-    """Every operation of /openapi.json, a bounded number of generated requests each, with the token."""
-    schema = schemathesis.openapi.from_url(f"{server.url}/openapi.json")
-    operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) >= 8
-    for operation in operations:
-
-        @given(case=operation.as_strategy())
-        @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
-        def check(case: Any) -> None:
-            case.call_and_validate(base_url=server.url, headers=AUTH, checks=[not_a_server_error])
-
-        check()

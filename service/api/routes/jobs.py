@@ -6,20 +6,19 @@ Two routers, so the app guards them apart: ``write_router`` always needs the tok
 
 from __future__ import annotations
 
-import re
 from datetime import datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Header, HTTPException, Query, Response
+from fastapi import APIRouter, Body, Header, HTTPException, Query, Response
 from fastapi import Path as PathParam
 from pydantic import BaseModel, ConfigDict
 
 from schemas.jobs import JobProgress, JobSpec, JobState, ShardCounts
 from service.api.deps import Context, ServiceContext
-from service.api.validation import SpecError, validate_spec
+from service.api.validation import validate_spec
 from service.jobs import JobEvent, JobFinished, JobNotFound, JobRecord
 
-IDEMPOTENCY_KEY = re.compile(r"^[A-Za-z0-9._:-]{1,200}$")
+IDEMPOTENCY_KEY = r"^[A-Za-z0-9._:-]{1,200}$"
 
 
 class JobPublic(BaseModel):
@@ -102,6 +101,26 @@ def _get_job(context: ServiceContext, job_id: str) -> JobRecord:
 
 
 JobId = Annotated[str, PathParam(min_length=1, max_length=64, description="the job id")]
+# OpenAPI links: from a job (as POST /jobs answers it) to its state, its events and its cancel
+JOB_LINKS = {
+    name: {"operationId": operation, "parameters": {"job_id": "$response.body#/id"}}
+    for name, operation in (("GetJob", "get_job"), ("GetJobEvents", "job_events"), ("CancelJob", "cancel_job"))
+}
+# a spec that runs on any service whose data root holds a KITTI-layout archive "kitti" with a test split
+SPEC_EXAMPLES = {
+    "nn": {
+        "summary": "nearest-neighbour labels of two evaluation pairs, small random teacher",
+        "value": {
+            "dataset": "kitti",
+            "archive_root": "kitti",
+            "pairs": {"protocol": "eval", "split": "test", "max_pairs": 2},
+            "teacher": {"version": "t0", "small": True},
+            "labeler": "nn",
+            "store": "examples/nn",
+            "shard_size": 2,
+        },
+    }
+}
 read_router = APIRouter(prefix="/jobs", tags=["jobs"])
 write_router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -110,19 +129,27 @@ write_router = APIRouter(prefix="/jobs", tags=["jobs"])
     "",
     status_code=201,
     response_model=JobPublic,
-    responses={200: {"description": "the existing job of this idempotency key", "model": JobPublic}},
+    responses={
+        201: {"description": "the new job", "links": JOB_LINKS},
+        200: {"description": "the existing job of this idempotency key", "model": JobPublic, "links": JOB_LINKS},
+        400: {"description": "a body that cannot be read as JSON (not UTF-8)"},
+    },
 )
 def submit_job(
-    spec: JobSpec,
+    spec: Annotated[JobSpec, Body(openapi_examples=SPEC_EXAMPLES)],
     context: Context,
     response: Response,
     idempotency_key: Annotated[
-        str | None, Header(description="client-chosen key; the same key returns the same job (default: spec hash)")
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            pattern=IDEMPOTENCY_KEY,
+            description="client-chosen key (1-200 of A-Z a-z 0-9 . _ : -); the same key returns the same job "
+            "(default: the spec's hash)",
+        ),
     ] = None,
 ) -> JobPublic:
     """Create a labeling job (201), or return the existing job of the same idempotency key (200)."""
-    if idempotency_key is not None and not IDEMPOTENCY_KEY.fullmatch(idempotency_key):
-        raise SpecError("Idempotency-Key", "Idempotency-Key must be 1-200 characters of A-Z a-z 0-9 . _ : -")
     normalised = validate_spec(spec, context.settings)
     record, created = context.table.create(normalised, idempotency_key or normalised.spec_hash())
     if created:

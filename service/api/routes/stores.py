@@ -29,7 +29,16 @@ class StoreList(BaseModel):
 router = APIRouter(prefix="/stores", tags=["stores"])
 
 
-@router.get("", response_model=StoreList)
+# OpenAPI link: from the listing to the first store's first epoch's statistics
+STATS_LINK = {
+    "GetEpochStats": {
+        "operationId": "get_epoch_stats",
+        "parameters": {"name": "$response.body#/stores/0/name", "epoch": "$response.body#/stores/0/epochs/0"},
+    }
+}
+
+
+@router.get("", response_model=StoreList, responses={200: {"description": "the stores", "links": STATS_LINK}})
 def get_stores(context: Context) -> StoreList:
     """The label stores (with committed epochs) under the configured store roots."""
     return StoreList(stores=list_stores(context.settings.store_roots))
