@@ -5,9 +5,10 @@ talk to this harness instead: ``python -m tests.workers.fault_harness`` starts a
 driver's) and two 1-CPU worker nodes (one labeler actor each), prints ``{"ready": ...}``, then runs one JSON
 command per input line and answers one JSON line:
 
-    {"scenario": "remove_node" | "kill_actor" | "kill_driver", "spec": {...JobSpec...}, "job_id": "..."}
+    {"scenario": "remove_node" | "kill_actor" | "kill_driver" | "none", "spec": {...JobSpec...}, "job_id": "..."}
 
-Each scenario runs the job, injects its fault once a shard has committed, lets the job finish, and reports
+Each scenario runs the job, injects its fault once a shard has committed ("none": the test injects its own,
+e.g. an S3 endpoint going away), lets the job finish, and reports
 the shards committed before the fault with their labeling attempts, and the driver's report. EOF or
 ``{"quit": true}`` shuts the cluster down.
 """
@@ -69,7 +70,7 @@ def run_scenario(cluster: Any, workers: list[Any], command: dict[str, Any]) -> d
     thread = threading.Thread(target=run_in_thread, args=(spec, job_id, outcome))
     thread.start()
     store = wait_for_commit(spec, thread)
-    before = snapshot(store, spec.epoch)
+    before = patiently(lambda: snapshot(store, spec.epoch))
     if scenario == "remove_node":
         cluster.remove_node(workers[-1], allow_graceful=False)
     elif scenario == "kill_actor":
@@ -77,13 +78,27 @@ def run_scenario(cluster: Any, workers: list[Any], command: dict[str, Any]) -> d
 
         names = [n for n in ray.util.list_named_actors() if n.startswith(f"caesar-labeler-{job_id}-")]
         ray.kill(ray.get_actor(sorted(names)[0]), no_restart=True)
-    else:
+    elif scenario != "none":
         raise ValueError(f"unknown scenario {scenario!r}")
     thread.join()
     if "error" in outcome:
         return outcome
-    store = open_store(spec.store)
-    return {"before": before, "after": snapshot(store, spec.epoch), "report": outcome["report"]}
+    after = patiently(lambda: snapshot(open_store(spec.store), spec.epoch))
+    return {"before": before, "after": after, "report": outcome["report"]}
+
+
+def patiently(read: Any) -> Any:
+    """``read()``, repeated while the bucket is unreachable (a test may have taken its endpoint away)."""
+    from pipeline.objstore import ObjectStoreUnavailableError
+
+    deadline = time.monotonic() + COMMIT_WAIT_S
+    while True:
+        try:
+            return read()
+        except ObjectStoreUnavailableError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
 
 
 def kill_driver(address: str, spec: Any, job_id: str) -> dict[str, Any]:
@@ -118,6 +133,7 @@ def run_in_thread(spec: Any, job_id: str, outcome: dict[str, Any]) -> None:
 
 def wait_for_commit(spec: Any, runner: threading.Thread | subprocess.Popen[bytes]) -> Any:
     """The store, once its epoch has a commit record (the job is mid-way)."""
+    from pipeline.objstore import ObjectStoreUnavailableError
     from workers.store import StoreNotFoundError, open_store
 
     deadline = time.monotonic() + COMMIT_WAIT_S
@@ -127,7 +143,7 @@ def wait_for_commit(spec: Any, runner: threading.Thread | subprocess.Popen[bytes
             store = open_store(spec.store)
             if store.commit_records(spec.epoch):
                 return store
-        except StoreNotFoundError:
+        except (StoreNotFoundError, ObjectStoreUnavailableError):  # not yet written, or the endpoint is away
             pass
         if not alive:
             raise RuntimeError("the job ended before its first commit")

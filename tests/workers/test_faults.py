@@ -1,7 +1,9 @@
-"""Fault injection on a real multi-node Ray cluster: a lost node, a killed actor, a killed driver.
+"""Fault injection on a real multi-node Ray cluster: a lost node, a killed actor, a killed driver, and with the
+archive and store in a bucket, a lost node and the S3 endpoint going away mid-job.
 
 The cluster (head + two 1-CPU workers) lives in a harness subprocess for the module (one Ray connection per
-process; the session's local Ray stays untouched). After each fault the job must finish with every pair
+process; the session's local Ray stays untouched). It reaches the test S3 server through an ``EndpointProxy``
+that a test can stop and start (same data behind it). After each fault the job must finish with every pair
 exactly once, and shards committed before the fault must not be labeled again (their attempt markers and
 commit records are unchanged).
 """
@@ -9,26 +11,30 @@ commit records are unchanged).
 from __future__ import annotations
 
 import json
+import os
 import queue
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from pipeline import objstore
 from schemas.jobs import JobSpec, PairSelection
+from tests import s3_server
 from tests.workers.conftest import make_spec
-from workers.store import open_store
+from workers.store import StoreNotFoundError, open_store
 
 REPLY_TIMEOUT_S = 300.0
 N_PAIRS = 8
 
 
 class Harness:
-    def __init__(self, log_path: Path) -> None:
+    def __init__(self, log_path: Path, env: dict[str, str]) -> None:
         self.log = open(log_path, "w")
         self.process = subprocess.Popen(
             [sys.executable, "-m", "tests.workers.fault_harness"],
@@ -37,6 +43,7 @@ class Harness:
             stderr=self.log,
             text=True,
             cwd=Path(__file__).resolve().parents[2],
+            env=env,
         )
         self.replies: queue.Queue[dict[str, Any]] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
@@ -77,9 +84,20 @@ class Harness:
 
 
 @pytest.fixture(scope="module")
-def harness(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Harness]:
+def s3_proxy(s3_endpoint: str) -> Iterator[s3_server.EndpointProxy]:
+    """The cluster's way to the test S3 server, which a test can take away and bring back."""
+    proxy = s3_server.EndpointProxy(s3_server.free_port(), int(os.environ[s3_server.PORT_ENV]))
+    proxy.start()
+    yield proxy
+    proxy.stop()
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory: pytest.TempPathFactory, s3_proxy: s3_server.EndpointProxy) -> Iterator[Harness]:
     log_path = tmp_path_factory.mktemp("fault_harness") / "harness.log"
-    h = Harness(log_path)
+    # few tries per request, so that an outage of seconds outlasts them and the driver retries whole shards
+    env = os.environ | {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{s3_proxy.port}", objstore.ATTEMPTS_ENV: "3"}
+    h = Harness(log_path, env)
     if not h.ready.get("ready"):
         h.close()
         pytest.fail(f"fault harness did not start: {h.ready}; log: {log_path.read_text()[-3000:]}")
@@ -131,3 +149,71 @@ def test_killing_the_driver_mid_job_and_rerunning_it(harness: Harness, small_kit
     report = answer["report"]
     assert report["resumed_shards"] >= len(answer["before"]["committed"])
     assert set(report["attempts"]).isdisjoint(answer["before"]["committed"])  # resumed, not relabeled
+
+
+@pytest.fixture(scope="module")
+def bucket_archive(s3_endpoint: str, small_kitti: Path) -> str:
+    """The small KITTI archive in a bucket; the workers get its URI only."""
+    return s3_server.upload_tree(small_kitti, s3_server.new_bucket("faults"), "lidar/kitti")
+
+
+def bucket_spec(bucket_archive: str, store: str, **overrides: Any) -> JobSpec:
+    pairs = PairSelection(protocol="eval", split="test", max_pairs=N_PAIRS)
+    return make_spec(bucket_archive, store, shard_size=1, pairs=pairs, **overrides)  # type: ignore[arg-type]
+
+
+def test_losing_a_worker_node_mid_job_with_archive_and_store_in_a_bucket(harness: Harness, bucket_archive: str) -> None:
+    spec = bucket_spec(bucket_archive, bucket_archive.replace("/lidar/kitti", "/labels/node-loss"))
+    answer = harness.run("remove_node", spec, "job-s3-node")
+    check_exactly_once_and_no_relabel(spec, answer)
+    assert len(answer["before"]["committed"]) < N_PAIRS
+
+
+def outage_after_first_commit(spec: JobSpec, proxy: s3_server.EndpointProxy, seconds: float) -> threading.Thread:
+    """A thread that waits for the job's first commit (read past the proxy), then takes the endpoint away."""
+
+    def run() -> None:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            try:
+                if open_store(spec.store).commit_records(spec.epoch):
+                    break
+            except StoreNotFoundError:
+                pass
+            time.sleep(0.05)
+        proxy.stop()
+        time.sleep(seconds)
+        proxy.start()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.slow
+def test_the_s3_endpoint_going_away_mid_job_and_coming_back(
+    harness: Harness, bucket_archive: str, s3_proxy: s3_server.EndpointProxy
+) -> None:
+    spec = bucket_spec(bucket_archive, bucket_archive.replace("/lidar/kitti", "/labels/outage"), max_retries=8)
+    outage = outage_after_first_commit(spec, s3_proxy, seconds=4.0)
+    answer = harness.run("none", spec, "job-s3-outage")
+    outage.join()
+    check_exactly_once_and_no_relabel(spec, answer)
+
+
+@pytest.mark.slow
+def test_an_unreachable_endpoint_fails_the_job_and_a_rerun_resumes(
+    harness: Harness, bucket_archive: str, s3_proxy: s3_server.EndpointProxy
+) -> None:
+    spec = bucket_spec(bucket_archive, bucket_archive.replace("/lidar/kitti", "/labels/unreachable"), max_retries=1)
+    outage = outage_after_first_commit(spec, s3_proxy, seconds=45.0)  # longer than every retry
+    first = harness.run("none", spec, "job-s3-unreachable")
+    outage.join()
+    assert first["report"]["state"] == "failed"
+    error = first["report"]["error"]
+    bucket = bucket_archive.split("/")[2]
+    assert "ObjectStoreUnavailableError" in error and "failed 3 times" in error and f"s3://{bucket}/" in error, error
+    committed = first["before"]["committed"]
+    rerun = harness.run("none", spec, "job-s3-unreachable")  # the same job again, the endpoint back
+    assert rerun["report"]["resumed_shards"] >= len(committed)
+    check_exactly_once_and_no_relabel(spec, rerun | {"before": first["before"]})
