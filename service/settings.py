@@ -1,12 +1,14 @@
 """The service's settings, read once from ``CAESAR_*`` environment variables and validated at start-up.
 
 Nothing else in the service reads the environment: the app factory takes a ``Settings`` value, so tests build
-one directly. Path lists use the OS path separator (``:`` on Linux) or commas.
+one directly. Path lists use the OS path separator (``:`` on Linux) or commas; an entry that is a bucket URI
+(``CAESAR_DATA_ROOTS=/data,s3://lidar/kitti``) allows that bucket prefix, matched on whole path segments.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -31,7 +33,8 @@ ENV_VARS: dict[str, str] = {
     "progress_interval_s": "CAESAR_PROGRESS_INTERVAL_S",
     "failed_pairs_limit": "CAESAR_FAILED_PAIRS_LIMIT",
 }
-_PATH_LISTS = ("data_roots", "store_roots")
+_PATH_LISTS = {"data_roots": "data_buckets", "store_roots": "store_buckets"}  # local roots -> bucket prefixes
+_REMOTE_SCHEMES = ("s3://", "gs://")
 
 
 class SettingsError(ValueError):
@@ -44,6 +47,8 @@ class Settings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     data_roots: tuple[Path, ...] = Field(..., min_length=1, description="archives and checkpoints must lie under one")
     store_roots: tuple[Path, ...] = Field(..., min_length=1, description="label stores must lie under one")
+    data_buckets: tuple[str, ...] = Field((), description="bucket prefixes archives may lie under (s3://b/p)")
+    store_buckets: tuple[str, ...] = Field((), description="bucket prefixes label stores may lie under")
     job_db: Path = Field(..., description="the service's DuckDB job table (one writer: this process)")
     token: str | None = Field(None, min_length=8, description="bearer token of the mutating routes")
     no_auth: bool = Field(False, description="allow running without a token (local development only)")
@@ -61,6 +66,15 @@ class Settings(BaseModel):
     @classmethod
     def _absolute(cls, roots: tuple[Path, ...]) -> tuple[Path, ...]:
         return tuple(Path(r).expanduser().resolve() for r in roots)
+
+    @field_validator("data_buckets", "store_buckets")
+    @classmethod
+    def _prefixes(cls, prefixes: tuple[str, ...]) -> tuple[str, ...]:
+        for prefix in prefixes:
+            bucket_and_key = prefix.split("://", 1)[-1].strip("/")
+            if not prefix.startswith(_REMOTE_SCHEMES) or not bucket_and_key or ".." in bucket_and_key.split("/"):
+                raise ValueError(f"{prefix!r} is not a bucket prefix like s3://bucket or s3://bucket/prefix")
+        return tuple(p.rstrip("/") for p in prefixes)
 
     @model_validator(mode="after")
     def _auth(self) -> Settings:
@@ -82,7 +96,9 @@ class Settings(BaseModel):
             if raw is None or raw == "":
                 continue
             if name in _PATH_LISTS:
-                values[name] = tuple(p for p in raw.replace(",", os.pathsep).split(os.pathsep) if p)
+                entries = [p for p in re.split(rf"[,{re.escape(os.pathsep)}](?!//)", raw) if p]  # keep s3://
+                values[name] = tuple(p for p in entries if not p.startswith(_REMOTE_SCHEMES))
+                values[_PATH_LISTS[name]] = tuple(p for p in entries if p.startswith(_REMOTE_SCHEMES))
             elif name in ("no_auth", "read_auth"):
                 values[name] = raw.strip().lower() in ("1", "true", "yes", "on")
             else:
@@ -91,7 +107,21 @@ class Settings(BaseModel):
             return cls.model_validate(values)
         except ValidationError as error:
             problems = "; ".join(
-                f"{ENV_VARS.get(str(e['loc'][0]), str(e['loc'][0])) if e['loc'] else 'settings'}: {e['msg']}"
-                for e in error.errors()
+                f"{_variable(str(e['loc'][0])) if e['loc'] else 'settings'}: {e['msg']}" for e in error.errors()
             )
             raise SettingsError(f"bad service settings: {problems}") from None
+
+
+def _variable(field: str) -> str:
+    """The environment variable of a settings field (bucket prefixes come from the roots' variables)."""
+    roots = {bucket: root for root, bucket in _PATH_LISTS.items()}
+    return ENV_VARS.get(roots.get(field, field), field)
+
+
+def under_bucket_prefix(uri: str, prefixes: tuple[str, ...]) -> bool:
+    """Whether a bucket URI lies under one of ``prefixes``, on whole path segments: ``s3://lidar/kitti-private``
+    is not under ``s3://lidar/kitti``, and a URI with a ``..`` segment is under none."""
+    if ".." in uri.split("://", 1)[-1].split("/"):
+        return False
+    uri = uri.rstrip("/")
+    return any(uri == p or uri.startswith(p + "/") for p in prefixes)

@@ -7,8 +7,9 @@ from pathlib import Path
 from fastapi import Request
 from fastapi.responses import JSONResponse
 
+from pipeline import objstore
 from schemas.jobs import JobSpec
-from service.settings import Settings
+from service.settings import Settings, under_bucket_prefix
 from service.stores import PathNotAllowed, resolve_under
 
 
@@ -25,9 +26,13 @@ def validate_spec(spec: JobSpec, settings: Settings) -> JobSpec:
     if spec.shard_size > settings.max_shard_size:
         raise SpecError("shard_size", f"shard_size {spec.shard_size} exceeds the service's {settings.max_shard_size}")
     _check_labeler(spec)
-    archive_root = _resolve(settings.data_roots, spec.archive_root, "archive_root", must_exist=True)
-    if not archive_root.is_dir():
-        raise SpecError("archive_root", f"archive_root {spec.archive_root!r} is not a folder")
+    archive_root: Path | str
+    if objstore.is_remote(spec.archive_root):
+        archive_root = _bucket_uri(settings.data_buckets, spec.archive_root, "archive_root")
+    else:
+        archive_root = _resolve(settings.data_roots, spec.archive_root, "archive_root", must_exist=True)
+        if not archive_root.is_dir():
+            raise SpecError("archive_root", f"archive_root {spec.archive_root!r} is not a folder")
     _check_archive(spec, archive_root)
     model_roots = settings.data_roots + settings.store_roots
     teacher = spec.teacher
@@ -38,11 +43,17 @@ def validate_spec(spec: JobSpec, settings: Settings) -> JobSpec:
     if segmenter is not None and segmenter.checkpoint is not None:
         checkpoint = _resolve(model_roots, segmenter.checkpoint, "segmenter.checkpoint", must_exist=True)
         segmenter = segmenter.model_copy(update={"checkpoint": str(checkpoint)})
-    store = _resolve(settings.store_roots, spec.store, "store", must_exist=False)
-    if store in settings.store_roots:
-        raise SpecError("store", f"store {spec.store!r} is a store root itself; name a folder under it")
-    if store.exists() and not store.is_dir():
-        raise SpecError("store", f"store {spec.store!r} exists and is not a folder")
+    store: Path | str
+    if objstore.is_remote(spec.store):
+        store = _bucket_uri(settings.store_buckets, spec.store, "store")
+        if store in settings.store_buckets:
+            raise SpecError("store", f"store {spec.store!r} is a store prefix itself; name a prefix under it")
+    else:
+        store = _resolve(settings.store_roots, spec.store, "store", must_exist=False)
+        if store in settings.store_roots:
+            raise SpecError("store", f"store {spec.store!r} is a store root itself; name a folder under it")
+        if store.exists() and not store.is_dir():
+            raise SpecError("store", f"store {spec.store!r} exists and is not a folder")
     return spec.model_copy(
         update={"archive_root": str(archive_root), "store": str(store), "teacher": teacher, "segmenter": segmenter}
     )
@@ -55,6 +66,14 @@ def _resolve(roots: tuple[Path, ...], value: str, field: str, *, must_exist: boo
         raise SpecError(field, str(error)) from None
 
 
+def _bucket_uri(prefixes: tuple[str, ...], value: str, field: str) -> str:
+    """A bucket URI allowed by the settings' prefixes (on whole path segments), without a trailing slash."""
+    if not under_bucket_prefix(value, prefixes):
+        allowed = ", ".join(prefixes) or "none are configured"
+        raise SpecError(field, f"{field} {value!r} is not under an allowed bucket prefix ({allowed})")
+    return value.rstrip("/")
+
+
 def _check_labeler(spec: JobSpec) -> None:
     from pipeline.labeler.base import LABELERS, LabelerOptionsError, labeler_config
 
@@ -64,7 +83,7 @@ def _check_labeler(spec: JobSpec) -> None:
         raise SpecError("labeler" if spec.labeler not in LABELERS else "labeler_options", str(error)) from None
 
 
-def _check_archive(spec: JobSpec, root: Path) -> None:
+def _check_archive(spec: JobSpec, root: Path | str) -> None:
     from pipeline.archives import ArchiveError, open_archive
 
     try:
@@ -76,7 +95,7 @@ def _check_archive(spec: JobSpec, root: Path) -> None:
                 raise SpecError("pairs.sequences", f"unknown sequences {missing}; the archive has {sorted(known)}")
         elif not archive.sequences(spec.pairs.split):
             raise SpecError("pairs.split", f"the archive has no sequences of split {spec.pairs.split!r}")
-    except (ArchiveError, OSError) as error:
+    except (ArchiveError, OSError, objstore.ObjectStoreUnavailableError) as error:
         raise SpecError("archive_root", f"cannot open {spec.dataset} archive {spec.archive_root!r}: {error}") from None
     except ValueError as error:  # an unknown split name
         if isinstance(error, SpecError):

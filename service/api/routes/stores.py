@@ -8,7 +8,9 @@ from fastapi import APIRouter, HTTPException
 from fastapi import Path as PathParam
 from pydantic import BaseModel, ConfigDict
 
+from pipeline import objstore
 from service.api.deps import Context
+from service.settings import under_bucket_prefix
 from service.stores import (
     EpochStats,
     PathNotAllowed,
@@ -55,9 +57,13 @@ def get_epoch_stats(
     context: Context,
 ) -> EpochStats:
     """Counts by status and distance bin, quantiles of inlier ratio and AR, failed pairs with their reasons."""
-    roots = context.settings.store_roots
+    roots, limit = context.settings.store_roots, context.settings.failed_pairs_limit
     try:
+        if objstore.is_remote(name):  # a store in a bucket, named by its URI (s3://bucket/labels/run1)
+            if not under_bucket_prefix(name, context.settings.store_buckets):
+                raise PathNotAllowed(f"store {name!r} is not under an allowed bucket prefix")
+            return epoch_stats(name, name, epoch, limit)
         path = resolve_under(roots, name, must_exist=True, what="store")
-        return epoch_stats(path, store_name(roots, path), epoch, context.settings.failed_pairs_limit)
+        return epoch_stats(path, store_name(roots, path), epoch, limit)
     except (PathNotAllowed, StoreNotFound) as error:
         raise HTTPException(404, str(error)) from None
