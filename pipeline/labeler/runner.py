@@ -15,7 +15,8 @@ import torch
 from pipeline.archives.base import Archive, ArchiveError
 from pipeline.fcgf import SMALL_FCGF, FCGFConfig, ResUNetBN2C, load_checkpoint
 from pipeline.labeler.base import Labeler
-from pipeline.labeler.inputs import CloudInput, PairInput, prepare_cloud
+from pipeline.labeler.inputs import CloudInput, PairInput, VoxelCues, prepare_cloud
+from pipeline.scan_cache import ScanCache
 from pipeline.segmentation.base import Segmenter, SegmenterError, SegmenterOutput
 from schemas.labels import PairLabels
 from schemas.scan import Scan, ScanPair
@@ -43,14 +44,28 @@ def build_teacher(
 
 
 class PairLabelingRunner:
-    """Owns a teacher, an optional segmenter and a labeler; ``label(archive, pairs)`` labels a shard."""
+    """Owns a teacher, an optional segmenter and a labeler; ``label(archive, pairs)`` labels a shard.
+
+    With a scan cache (``cache``, whose segmenter is F_sem), a labeler that needs semantics reads each scan's
+    F_sem and saliency from it instead of running the segmenter; the "segment" stage then times the cache.
+    """
 
     def __init__(
-        self, teacher: ResUNetBN2C, labeler: Labeler, segmenter: Segmenter | None = None, device: str = "cpu"
+        self,
+        teacher: ResUNetBN2C,
+        labeler: Labeler,
+        segmenter: Segmenter | None = None,
+        device: str = "cpu",
+        cache: ScanCache | None = None,
     ) -> None:
-        if labeler.needs_semantics and segmenter is None:
+        if labeler.needs_semantics and segmenter is None and cache is None:
             raise ValueError("this labeler needs a segmenter (F_sem), none was given")
+        if cache is not None and cache.voxel_size != teacher.config.voxel_size:
+            raise ValueError(
+                f"the scan cache holds voxels of {cache.voxel_size} m, the teacher uses {teacher.config.voxel_size} m"
+            )
         self.teacher, self.labeler, self.segmenter, self.device = teacher, labeler, segmenter, device
+        self.cache = cache
 
     def label(self, archive: Archive, pairs: Sequence[ScanPair]) -> list[LabeledPair]:
         """Label ``pairs`` as one batch (SATR adapts per batch); the result is in the order of ``pairs``."""
@@ -79,12 +94,15 @@ class PairLabelingRunner:
     def _prepare(self, source: Scan, target: Scan) -> tuple[PairInput, tuple[tuple[str, float], ...]]:
         start = time.perf_counter()
         semantics: list[SegmenterOutput | None] = [None, None]
-        if self.labeler.needs_semantics and self.segmenter is not None:
+        cues: list[VoxelCues | None] = [None, None]
+        if self.labeler.needs_semantics and self.cache is not None:
+            cues = [self.cache.cues(source), self.cache.cues(target)]
+        elif self.labeler.needs_semantics and self.segmenter is not None:
             semantics = [self.segmenter(source), self.segmenter(target)]
         segmented = time.perf_counter()
         clouds: list[CloudInput] = [
-            prepare_cloud(scan.points, self.teacher, sem, self.device)
-            for scan, sem in zip((source, target), semantics, strict=True)
+            prepare_cloud(scan.points, self.teacher, sem, self.device, cues=cue)
+            for scan, sem, cue in zip((source, target), semantics, cues, strict=True)
         ]
         described = time.perf_counter()
         timings = (("segment", segmented - start), ("describe", described - segmented))
