@@ -3,6 +3,11 @@
 #   docker compose -f docker/compose.yaml up -d --scale ray-worker=4
 #   docker compose -f docker/compose.yaml --profile gpu up -d --scale ray-worker-gpu=2   # GPU nodes too
 # Archives are read from ${CAESAR_ARCHIVES:-./data} (mounted read-only at /data in every node).
+# Archives and stores in buckets instead (no shared disk needed): set the standard AWS variables, which every node
+# passes through, and allow the prefixes, e.g. CAESAR_DATA_ROOTS=/data,s3://lidar/kitti and
+# CAESAR_STORE_ROOTS=/stores,s3://labels. The "s3" profile adds a local S3-compatible server (MinIO) for that:
+#   export AWS_ENDPOINT_URL=http://s3:9000 AWS_ACCESS_KEY_ID=caesar AWS_SECRET_ACCESS_KEY=$(openssl rand -hex 16)
+#   docker compose -f docker/compose.yaml --profile s3 up -d   # creates the bucket ${CAESAR_BUCKET:-caesar}
 name: caesar
 
 x-node: &node
@@ -18,8 +23,14 @@ x-node: &node
     CAESAR_TOKEN: ${CAESAR_TOKEN:?set CAESAR_TOKEN}
     RAY_AUTH_MODE: token
     RAY_AUTH_TOKEN: ${CAESAR_TOKEN:?set CAESAR_TOKEN}
-    CAESAR_DATA_ROOTS: /data
-    CAESAR_STORE_ROOTS: /stores
+    CAESAR_DATA_ROOTS: ${CAESAR_DATA_ROOTS:-/data}
+    CAESAR_STORE_ROOTS: ${CAESAR_STORE_ROOTS:-/stores}
+    # the standard AWS configuration, passed through when set (endpoint, keys, region, profile)
+    AWS_ENDPOINT_URL:
+    AWS_ACCESS_KEY_ID:
+    AWS_SECRET_ACCESS_KEY:
+    AWS_DEFAULT_REGION:
+    AWS_PROFILE:
   volumes:
     - ${CAESAR_ARCHIVES:-./data}:/data:ro
     - stores:/stores
@@ -89,6 +100,37 @@ services:
       timeout: 5s
       retries: 6
 
+  s3:
+    # a local S3-compatible bucket server for archives and stores (profile "s3"); its keys are the AWS ones above
+    image: ${CAESAR_S3_IMAGE:-minio/minio:RELEASE.2025-04-22T22-12-26Z}
+    profiles: ["s3"]
+    command: ["server", "/buckets", "--address", ":9000"]
+    environment:
+      MINIO_ROOT_USER: ${AWS_ACCESS_KEY_ID:?set AWS_ACCESS_KEY_ID for the s3 profile}
+      MINIO_ROOT_PASSWORD: ${AWS_SECRET_ACCESS_KEY:?set AWS_SECRET_ACCESS_KEY for the s3 profile}
+    volumes:
+      - buckets:/buckets
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+    restart: unless-stopped
+
+  s3-bucket:
+    # one-shot: create the bucket the nodes use (s3fs is in the image; exists_ok when it is there already)
+    <<: *node
+    profiles: ["s3"]
+    entrypoint: ["python", "-c", "import os, s3fs; s3fs.S3FileSystem().mkdir(os.environ['CAESAR_BUCKET'], exist_ok=True)"]
+    environment:
+      <<: *env
+      CAESAR_BUCKET: ${CAESAR_BUCKET:-caesar}
+    restart: "no"
+    depends_on:
+      s3:
+        condition: service_healthy
+
 volumes:
   stores: # the label stores: every node writes shards here, the API reads them
   state: # the API's job table
+  buckets: # the s3 profile's bucket server

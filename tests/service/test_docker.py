@@ -65,9 +65,24 @@ def test_compose_shares_the_store_volume_shm_and_one_token(compose: dict[str, An
     assert "stores" in compose["volumes"]
     tokens = set()
     for name, service in services.items():
+        if name == "s3":  # the s3 profile's bucket server is no node
+            continue
         assert "stores:/stores" in service["volumes"], name
         assert service["shm_size"], name
         env = service["environment"]
         assert env["CAESAR_TOKEN"] == env["RAY_AUTH_TOKEN"], name
         tokens.add(env["CAESAR_TOKEN"])
     assert len(tokens) == 1 and "CAESAR_TOKEN" in tokens.pop()
+
+
+def test_compose_s3_profile_and_the_aws_configuration(compose: dict[str, Any]) -> None:
+    services = compose["services"]
+    assert services["s3"]["profiles"] == ["s3"] and services["s3-bucket"]["profiles"] == ["s3"]
+    assert services["s3-bucket"]["depends_on"]["s3"]["condition"] == "service_healthy"
+    for name, service in services.items():
+        if name == "s3":
+            continue
+        env = service["environment"]
+        # passed through from the host when set, never written into the file
+        assert all(env[var] is None for var in ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")), name
+        assert env["CAESAR_DATA_ROOTS"].startswith("${CAESAR_DATA_ROOTS"), name
