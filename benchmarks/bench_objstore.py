@@ -26,7 +26,9 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from bench_workers import QUERIES, _Row, archive_root, labeling_job, synthetic_store  # benchmarks/ is on sys.path
+
+# benchmarks/ is on sys.path when a script runs from there
+from bench_workers import QUERIES, _Row, archive_root, labeling_job, print_table, synthetic_store
 
 from schemas.label_store import rows_to_table
 from schemas.labels import PairLabels
@@ -146,11 +148,7 @@ def main() -> None:
             s3_server.stop(server)
 
     table.append(("load average (1 min) at end", f"{os.getloadavg()[0]:.1f}"))
-    width = max(len(k) for k, _ in table)
-    print(f"{'measure':<{width}}  value")
-    print(f"{'-' * width}  -----")
-    for key, value in table:
-        print(f"{key:<{width}}  {value}")
+    print_table(table)
 
 
 if __name__ == "__main__":

@@ -176,6 +176,11 @@ def main() -> None:
         )
 
     table.append(("load average (1 min) at end", f"{os.getloadavg()[0]:.1f}"))
+    print_table(table)
+
+
+def print_table(table: list[tuple[str, str]]) -> None:
+    """A two-column (measure, value) table, aligned."""
     width = max(len(k) for k, _ in table)
     print(f"{'measure':<{width}}  value")
     print(f"{'-' * width}  -----")
