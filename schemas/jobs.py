@@ -70,6 +70,12 @@ class JobSpec(BaseModel):
     )
     labeler_options: dict[str, Any] = Field(default_factory=dict, description="LabelerConfig fields to override")
     store: str = Field(..., min_length=1, description="label store path or URI")
+    cache: str | None = Field(
+        None, min_length=1, description="scan cache root (F_sem and saliency per scan, shared by every epoch)"
+    )
+    cache_precision: Literal["float16", "float32"] = Field(
+        "float16", description="how the cache stores F_sem: float16 (half the bytes) or float32 (exact)"
+    )
     epoch: int = Field(0, ge=0, le=100_000)
     shard_size: int = Field(8, ge=1, le=10_000, description="pairs per shard (one Ray task)")
     max_retries: int = Field(3, ge=0, le=20, description="retries of a shard after a transient failure")
@@ -113,4 +119,7 @@ class JobProgress(BaseModel):
     pairs_failed: int = 0  # failed rows (deterministic per-pair failures) in committed shards
     pairs_per_second: float = 0.0
     eta_seconds: float | None = None
+    cache_hits: int = 0  # scan-cache lookups of this run that found a valid entry
+    cache_misses: int = 0  # ... that found none (computed and written)
+    cache_replaced: int = 0  # ... that found a bad entry (recomputed and replaced)
     error: str = ""  # why the job failed, when it did

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from service.cli_cache import cache_app
 from service.cli_common import open_archive_option, select_sequences
 from service.cli_demo import register as register_demo_command
 from service.cli_label_pair import register as register_label_pair_command
@@ -18,8 +19,16 @@ from service.cli_train import register as register_train_command
 if TYPE_CHECKING:
     from pipeline.synth.archive import SynthConfig
 
-app = typer.Typer(name="caesar", no_args_is_help=True, add_completion=False, help="CAESAR pseudo-label service")
+# rich_markup_mode=None: help texts print literally (rich would turn "00:train:300" into an emoji shortcode)
+app = typer.Typer(
+    name="caesar",
+    no_args_is_help=True,
+    add_completion=False,
+    rich_markup_mode=None,
+    help="CAESAR pseudo-label service",
+)
 app.add_typer(seg_app, name="seg", help="the frozen segmentation model: train and evaluate")
+app.add_typer(cache_app, name="cache", help="the scan cache: build it for an archive, its statistics")
 register_service_commands(app)  # serve, label, jobs, store
 register_train_command(app)  # train: the unsupervised loop
 register_demo_command(app)  # demo: the whole product on the embedded default
@@ -158,7 +167,7 @@ def synth(
         str, typer.Option(help="NAME:SPLIT:FRAMES list (10 Hz frames), e.g. 00:train:300,06:val:150,08:test:300")
     ] = "00:train:300,06:val:150,08:test:300",
     layouts: Annotated[str, typer.Option(help="comma-separated: kitti, nuscenes")] = "kitti,nuscenes",
-    seed: SeedOpt = 0,
+    seed: Annotated[int, typer.Option(help="seed of the synthetic world (scenes, trajectories, sensor noise)")] = 0,
 ) -> None:
     """Generate the synthetic LiDAR archive (KITTI and nuScenes layouts, SemanticKITTI labels)."""
     from pydantic import ValidationError

@@ -12,16 +12,17 @@ from __future__ import annotations
 import os
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from pipeline.archives import Archive, open_archive
-from pipeline.labeler.base import make_labeler
+from pipeline.labeler.base import labeler_config, make_labeler
 from pipeline.labeler.runner import LabeledPair, PairLabelingRunner, build_teacher
 from pipeline.metrics import inlier_ratio
-from pipeline.segmentation.base import make_segmenter
+from pipeline.scan_cache import DEFAULT_SALIENCY_NEIGHBOURS, CacheCounters, ScanCache, segmenter_hash
+from pipeline.segmentation.base import Segmenter, make_segmenter
 from schemas.jobs import JobSpec
 from schemas.label_store import GT_INLIER_THRESHOLD_M, CommitRecord, rows_to_table
 from schemas.scan import Scan, ScanPair, SequenceIndex
@@ -47,6 +48,7 @@ class ShardResult:
     won: bool  # whether this attempt's file is the committed one
     seconds: float  # time inside the actor for this call
     worker: str
+    cache: CacheCounters = field(default_factory=CacheCounters)  # the scan cache's lookups of this call
 
 
 class ShardLabeler:
@@ -68,7 +70,8 @@ class ShardLabeler:
             seg = spec.segmenter
             segmenter = make_segmenter(seg.name, checkpoint=seg.checkpoint, device=self.device, **seg.options)
         labeler = make_labeler(spec.labeler, spec.labeler_options)
-        self.runner = PairLabelingRunner(teacher, labeler, segmenter, self.device)
+        self.cache = job_cache(spec, segmenter, teacher.config.voxel_size) if labeler.needs_semantics else None
+        self.runner = PairLabelingRunner(teacher, labeler, segmenter, self.device, cache=self.cache)
         self.archive = archive if archive is not None else open_archive(spec.dataset, spec.archive_root)
         self.store = open_store(spec.store, create=True)
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
@@ -87,7 +90,9 @@ class ShardLabeler:
             )
         self.store.record_attempt(spec.epoch, task.shard, task.attempt, task.job_id, self.worker)
         archive = RecordingArchive(self.archive)
+        cache_before = self.cache.counters.copy() if self.cache is not None else CacheCounters()
         labeled = self.runner.label(archive, task.pairs)
+        cache_counts = self.cache.counters.minus(cache_before) if self.cache is not None else CacheCounters()
         ratios = [gt_inlier_ratio(lp, archive.points) for lp in labeled]
         archive.points.clear()
         table = rows_to_table(labeled, spec.teacher.version, spec.epoch, ratios)
@@ -101,9 +106,25 @@ class ShardLabeler:
             worker=self.worker,
             labeling_seconds=time.perf_counter() - start,
         )
-        return ShardResult(
-            task.shard, task.attempt, outcome.record, True, outcome.won, time.perf_counter() - start, self.worker
-        )
+        seconds = time.perf_counter() - start
+        record, won = outcome.record, outcome.won
+        return ShardResult(task.shard, task.attempt, record, True, won, seconds, self.worker, cache_counts)
+
+
+def job_cache(spec: JobSpec, segmenter: Segmenter | None, voxel_size: float) -> ScanCache | None:
+    """The job's scan cache (None without ``spec.cache``), keyed by the segmenter's checkpoint bytes."""
+    if spec.cache is None or spec.segmenter is None or segmenter is None:
+        return None
+    seg = spec.segmenter
+    dcrm = getattr(labeler_config(spec.labeler, spec.labeler_options), "dcrm", None)
+    return ScanCache(
+        spec.cache,
+        segmenter,
+        segmenter_hash(seg.name, seg.checkpoint, seg.options),
+        voxel_size,
+        getattr(dcrm, "saliency_neighbours", DEFAULT_SALIENCY_NEIGHBOURS),
+        spec.cache_precision,
+    )
 
 
 def gt_inlier_ratio(

@@ -4,7 +4,8 @@
 ``JobProgress``. In order:
 
 1. plan: open the archive, select the pairs, cut them into shards with stable ids (``workers.shards``);
-2. claim the store epoch for this teacher and plan (a second job with another teacher is refused);
+2. check that the scan cache root (``spec.cache``) takes writes, then claim the store epoch for this teacher and
+   plan (a second job with another teacher is refused);
 3. resume: shards with a commit record are done (from any earlier run of the job) and are not relabeled;
 4. label: a fixed pool of actors, at most ``IN_FLIGHT_PER_ACTOR`` shards queued per actor (backpressure);
    a lost actor / node / worker is replaced and its shards retried with exponential backoff, up to
@@ -33,6 +34,7 @@ from typing import Any
 from pipeline.archives import Archive, open_archive
 from pipeline.labeler.base import labeler_config
 from pipeline.objstore import ObjectStoreUnavailableError
+from pipeline.scan_cache import CacheCounters, check_writable
 from schemas.jobs import JobProgress, JobSpec, JobState, ShardCounts
 from schemas.label_store import CommitRecord
 from workers.actors import ShardResult, ShardTask, labeler_actor_class
@@ -148,6 +150,7 @@ class _JobRun:
         self.waiting: dict[int, float] = {}  # shard -> monotonic time its retry may start
         self.report = JobReport(JobProgress(state="running"))
         self.pairs_this_run = 0
+        self.cache = CacheCounters()  # scan-cache lookups of the shards labeled this run
         self.first_dispatch: float | None = None
         self.cancelling = False
         self.plan: JobPlan | None = None
@@ -180,6 +183,8 @@ class _JobRun:
         labeler_config(spec.labeler, spec.labeler_options)  # bad options fail here, before any actor starts
         self.archive = open_archive(spec.dataset, spec.archive_root)
         self.plan = plan = plan_job(spec, self.archive)  # builds the index of every sequence once, for the job
+        if spec.cache is not None:
+            check_writable(spec.cache)  # an unusable cache root fails the job here, naming the root
         store = open_store(spec.store, create=True)
         store.claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, self.job_id)
         self.committed = {s: r for s, r in store.commit_records(spec.epoch).items() if s < len(plan.shards)}
@@ -351,6 +356,9 @@ class _JobRun:
         if result.labeled:
             self.pairs_this_run += len(self.plan_pairs(call.shard))
             self.report.actor_seconds += result.seconds
+            self.cache.hits += result.cache.hits
+            self.cache.misses += result.cache.misses
+            self.cache.replaced += result.cache.replaced
         self.emit()
 
     def shard_failed(self, call: _Call, error: Exception) -> None:
@@ -410,6 +418,9 @@ class _JobRun:
             pairs_failed=failed_rows,
             pairs_per_second=rate,
             eta_seconds=(remaining / rate if rate > 0 else None) if remaining else 0.0,
+            cache_hits=self.cache.hits,
+            cache_misses=self.cache.misses,
+            cache_replaced=self.cache.replaced,
             error=error,
         )
 

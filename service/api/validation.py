@@ -43,20 +43,32 @@ def validate_spec(spec: JobSpec, settings: Settings) -> JobSpec:
     if segmenter is not None and segmenter.checkpoint is not None:
         checkpoint = _resolve(model_roots, segmenter.checkpoint, "segmenter.checkpoint", must_exist=True)
         segmenter = segmenter.model_copy(update={"checkpoint": str(checkpoint)})
-    store: Path | str
-    if objstore.is_remote(spec.store):
-        store = _bucket_uri(settings.store_buckets, spec.store, "store")
-        if store in settings.store_buckets:
-            raise SpecError("store", f"store {spec.store!r} is a store prefix itself; name a prefix under it")
-    else:
-        store = _resolve(settings.store_roots, spec.store, "store", must_exist=False)
-        if store in settings.store_roots:
-            raise SpecError("store", f"store {spec.store!r} is a store root itself; name a folder under it")
-        if store.exists() and not store.is_dir():
-            raise SpecError("store", f"store {spec.store!r} exists and is not a folder")
+    store = _store_location(settings, spec.store, "store")
+    cache = None if spec.cache is None else str(_store_location(settings, spec.cache, "cache"))  # beside the stores
     return spec.model_copy(
-        update={"archive_root": str(archive_root), "store": str(store), "teacher": teacher, "segmenter": segmenter}
+        update={
+            "archive_root": str(archive_root),
+            "store": str(store),
+            "cache": cache,
+            "teacher": teacher,
+            "segmenter": segmenter,
+        }
     )
+
+
+def _store_location(settings: Settings, value: str, field: str) -> Path | str:
+    """A folder (or bucket prefix) under the store roots for a label store or a scan cache."""
+    if objstore.is_remote(value):
+        uri = _bucket_uri(settings.store_buckets, value, field)
+        if uri in settings.store_buckets:
+            raise SpecError(field, f"{field} {value!r} is a store prefix itself; name a prefix under it")
+        return uri
+    path = _resolve(settings.store_roots, value, field, must_exist=False)
+    if path in settings.store_roots:
+        raise SpecError(field, f"{field} {value!r} is a store root itself; name a folder under it")
+    if path.exists() and not path.is_dir():
+        raise SpecError(field, f"{field} {value!r} exists and is not a folder")
+    return path
 
 
 def _resolve(roots: tuple[Path, ...], value: str, field: str, *, must_exist: bool) -> Path:

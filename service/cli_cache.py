@@ -1,0 +1,104 @@
+"""``caesar cache build`` / ``caesar cache stats``: the scan cache of a whole archive, and what a cache root holds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from service.cli_common import open_archive_option, select_sequences
+
+cache_app = typer.Typer(no_args_is_help=True, help="the scan cache: F_sem and saliency per scan, computed once")
+
+
+@cache_app.command("build")
+def build(
+    archive_root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root folder")],
+    cache_root: Annotated[Path, typer.Option(help="cache root (created if absent)")],
+    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes, folder")] = "kitti",
+    segmenter: Annotated[str, typer.Option(help="F_sem: unet, oracle, precomputed or a plugin")] = "unet",
+    segmenter_checkpoint: Annotated[Path | None, typer.Option(help="F_sem checkpoint (unet: caesar seg train)")] = None,
+    split: Annotated[str | None, typer.Option(help="split whose sequences are cached (default: train)")] = None,
+    sequences: Annotated[str | None, typer.Option(help="comma-separated sequences; overrides --split")] = None,
+    voxel_size: Annotated[float, typer.Option(help="the labeler's (teacher's) voxel edge in metres")] = 0.3,
+    precision: Annotated[str, typer.Option(help="float16 (half the bytes) or float32 (exact)")] = "float16",
+    workers: Annotated[int | None, typer.Option(min=1, help="cache actors (default: one per CPU)")] = None,
+    shard_size: Annotated[int, typer.Option(min=1, help="scans per actor call")] = 16,
+    device: Annotated[str, typer.Option(help="torch device of the segmenter (cpu, cuda)")] = "cpu",
+    ray_address: Annotated[str, typer.Option(help="'local' (a private Ray) or a cluster address")] = "local",
+) -> None:
+    """Fill the scan cache for the chosen sequences of an archive (resumable: valid entries are kept)."""
+    from pydantic import ValidationError
+    from tqdm import tqdm
+
+    from pipeline.scan_cache import ScanCacheError, check_writable
+    from schemas.jobs import SegmenterSpec
+    from workers.cache_build import CacheBuildSpec, CacheBuildStats, build_cache, plan_scans
+    from workers.cluster import connect
+
+    try:
+        spec = CacheBuildSpec(
+            dataset=dataset,
+            archive_root=str(archive_root.resolve()),
+            cache_root=str(cache_root.resolve()),
+            segmenter=SegmenterSpec(
+                name=segmenter, checkpoint=str(segmenter_checkpoint.resolve()) if segmenter_checkpoint else None
+            ),
+            voxel_size=voxel_size,
+            precision=precision,
+            shard_size=shard_size,
+            device=device,
+        )
+    except ValidationError as error:
+        raise typer.BadParameter(str(error)) from None
+    _check_segmenter(spec.segmenter.name, spec.segmenter.checkpoint)
+    try:
+        check_writable(spec.cache_root)
+    except ScanCacheError as error:
+        raise typer.BadParameter(str(error), param_hint="--cache-root") from None
+    archive = open_archive_option(dataset, archive_root)
+    scans = plan_scans(archive, select_sequences(archive, sequences, split, "train"))
+    connect(ray_address)
+    with tqdm(total=len(scans), desc="caching", unit="scan") as bar:
+
+        def show(progress: CacheBuildStats) -> None:
+            bar.update(progress.scans - bar.n)
+
+        stats = build_cache(spec, scans, workers, show)
+    typer.echo(
+        f"{stats.scans} scans in {stats.seconds:.1f} s on {stats.workers} workers: {stats.hits} already present, "
+        f"{stats.computed} computed, {stats.replaced} replaced, {len(stats.failed)} failed; "
+        f"{stats.bytes_per_scan / 1e6:.2f} MB per scan"
+    )
+    for scan_id, reason in stats.failed:
+        typer.echo(f"  failed {scan_id}: {reason}")
+    typer.echo(f"cache: {spec.cache_root}")
+
+
+def _check_segmenter(name: str, checkpoint: str | None) -> None:
+    """Refuse an unknown segmenter or a bad checkpoint here, before Ray starts, naming the options."""
+    from pipeline.segmentation.base import SegmenterError, make_segmenter
+
+    try:
+        make_segmenter(name, checkpoint)
+    except (SegmenterError, ValueError, OSError) as error:
+        raise typer.BadParameter(str(error), param_hint="--segmenter/--segmenter-checkpoint") from None
+
+
+@cache_app.command("stats")
+def stats(cache_root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="cache root")]) -> None:
+    """Entries and bytes per (segmenter, voxel size, precision) key of a cache root."""
+    from pipeline.scan_cache import ScanCacheError, cache_stats
+
+    try:
+        keys = cache_stats(cache_root)
+    except ScanCacheError as error:
+        raise typer.BadParameter(str(error), param_hint="--cache-root") from None
+    typer.echo(f"{'key':<48} {'segmenter':<12} {'entries':>8} {'MB':>10} {'MB/entry':>9}")
+    for key in keys:
+        typer.echo(
+            f"{key.folder:<48} {key.segmenter:<12} {key.entries:>8} {key.bytes / 1e6:>10.1f} "
+            f"{key.bytes_per_entry / 1e6:>9.2f}"
+        )
+    typer.echo(f"{len(keys)} keys, {sum(k.entries for k in keys)} entries, {sum(k.bytes for k in keys) / 1e6:.1f} MB")
