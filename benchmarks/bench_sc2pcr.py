@@ -1,4 +1,4 @@
-"""SC2-PCR (pipeline.labeler.sc2pcr) against Open3D RANSAC on one pair, CPU, at N correspondences.
+"""SC2-PCR (pipeline.labeler.sc2pcr) against today's implementation and Open3D RANSAC on one pair, CPU.
 
 The pair: the real SemanticKITTI HDL-64E scan 000000 as source; the target is the same scan moved by a known
 random rigid transform, with 2 cm noise and a random 70 % of its points (as tests/pipeline/test_registration.py
@@ -7,12 +7,18 @@ protocol: N random keypoints per cloud, feature nearest neighbours source -> tar
 (N correspondences), then SC2-PCR with its KITTI defaults or Open3D RANSAC with the protocol's settings
 (``--ransac-iterations`` at most; the protocol's 4,000,000 with confidence 0.999 early stop).
 
+"core" is ``sc2pcr`` alone on the N correspondences (no matching); "today" is the implementation before the
+int8 / shared-distance rewrite, kept below as ``reference_sc2pcr`` (dense cdist blocks, a float32 SC2 product,
+a second distance pass for NMS, local compatibilities recomputed). Both run alternately in one process, so a
+loaded machine slows both alike; "today/core" is the ratio of their medians and "max |dT|" the largest
+difference between their poses' entries.
+
 Every (estimator, N) runs in a fresh process with ``--threads`` torch and OpenMP threads: "time" is the median of
 ``--repeats`` runs after a first (cold) run, "peak MB" the growth of the process's peak RSS
 (``resource.getrusage(...).ru_maxrss``) over the cold run, i.e. what the call needed above what was already
-resident (features, imports). "sc2 core" is ``sc2pcr`` alone on the N correspondences (no matching).
+resident (features, imports).
 
-    .venv/bin/python benchmarks/bench_sc2pcr.py [--threads 2] [--repeats 3] [--sizes 1000 4000 8000]
+    .venv/bin/python benchmarks/bench_sc2pcr.py [--threads 2] [--repeats 3] [--sizes 1000 4000 8000] [--no-ransac]
 """
 
 from __future__ import annotations
@@ -29,10 +35,113 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from pipeline.labeler.sc2pcr import (
+    Hypotheses,
+    Sc2PcrConfig,
+    Sc2PcrEstimator,
+    Sc2PcrEstimatorConfig,
+    Sc2PcrResult,
+    _subsample,
+    best_hypothesis,
+    check_correspondences,
+    leading_eigenvector,
+    match_features,
+    sc2pcr,
+    weighted_svd,
+)
 
 # ../shared/data beside the project root, as in tests/conftest.py; CAESAR_SHARED_DATA overrides it
 SHARED_DATA = Path(os.environ.get("CAESAR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 SCAN = SHARED_DATA / "semantickitti_scan" / "000000.bin"
+
+
+# --- today's SC2-PCR hypotheses (before the int8 / shared-distance rewrite), the reference of the ratio --------
+# Kept verbatim apart from names: dense cdist blocks of 1024 rows, a float32 copy of hard_tight for the SC2
+# product, NMS by a second pass of source distances, local compatibilities recomputed from the sets' points.
+_EXACT = "donot_use_mm_for_euclid_dist"
+
+
+def reference_compatibility(src: torch.Tensor, tgt: torch.Tensor, d: float, chunk: int = 1024):
+    src32 = (src - src.mean(dim=0)).float()
+    tgt32 = (tgt - tgt.mean(dim=0)).float()
+    n = len(src32)
+    sc = torch.empty((n, n), dtype=torch.float32)
+    hard = torch.empty((n, n), dtype=torch.bool)
+    tight = torch.empty((n, n), dtype=torch.bool)
+    for first in range(0, n, chunk):
+        rows = slice(first, first + chunk)
+        cross = torch.cdist(src32[rows], src32, compute_mode=_EXACT)
+        cross.sub_(torch.cdist(tgt32[rows], tgt32, compute_mode=_EXACT)).abs_()
+        torch.lt(cross, d, out=hard[rows])
+        torch.lt(cross, d / 2, out=tight[rows])
+        torch.mul(cross, cross, out=sc[rows])
+        sc[rows].mul_(-1.0 / d**2).add_(1.0).clamp_(min=0.0)
+    return sc, hard, tight
+
+
+def reference_pick_seeds(src, scores, radius_m: float, max_seeds: int, chunk: int = 1024):
+    src32 = (src - src.mean(dim=0)).float()
+    is_max = torch.empty(len(src32), dtype=torch.bool)
+    for first in range(0, len(src32), chunk):
+        rows = slice(first, first + chunk)
+        near = torch.cdist(src32[rows], src32, compute_mode=_EXACT) < radius_m
+        beaten = near & (scores[None, :] > scores[rows, None])
+        is_max[rows] = ~beaten.any(dim=1)
+    return torch.argsort(scores * is_max, descending=True, stable=True)[:max_seeds]
+
+
+def reference_second_order(hard, hard_tight, rows, chunk: int = 1024):
+    tight = hard_tight.float()
+    blocks = [(tight[rows[f : f + chunk]] @ tight) * hard[rows[f : f + chunk]] for f in range(0, len(rows), chunk)]
+    return torch.cat(blocks) if blocks else tight.new_zeros((0, tight.shape[1]))
+
+
+def _local_cross(src_sets, tgt_sets):
+    return (
+        torch.cdist(src_sets, src_sets, compute_mode=_EXACT) - torch.cdist(tgt_sets, tgt_sets, compute_mode=_EXACT)
+    ).abs()
+
+
+def _gather_sets(points, index):
+    return points[index] if points.ndim == 2 else torch.gather(points, 1, index[..., None].expand(-1, -1, 3))
+
+
+def reference_generate_hypotheses(src, tgt, config: Sc2PcrConfig, weights=None, generator=None) -> Hypotheses:
+    check_correspondences(src, tgt)
+    used = _subsample(len(src), config.max_correspondences, weights, generator, src.device)
+    p, q = src[used].float(), tgt[used].float()
+    p, q = p - p.mean(dim=0), q - q.mean(dim=0)
+    n, d, chunk = len(p), config.compatibility_m, config.chunk_rows
+    sc, hard, tight = reference_compatibility(p, q, d, chunk)
+    confidence = leading_eigenvector(sc, config.power_iterations)
+    del sc
+    seeds = reference_pick_seeds(p, confidence, config.nms_radius_m, max(1, int(n * config.seed_ratio)), chunk)
+    sc2 = reference_second_order(hard, tight, seeds, chunk)
+    del hard, tight
+    k1 = min(config.k1, n)
+    sc2[torch.arange(len(seeds)), seeds] = float("inf")
+    knn = torch.topk(sc2, k1, dim=1).indices
+    del sc2
+    src_k1, tgt_k1 = _gather_sets(p, knn), _gather_sets(q, knn)
+    local_hard = (_local_cross(src_k1, tgt_k1) < d).float()
+    local_sc2 = (local_hard[:, :1, :] @ local_hard)[:, 0]
+    k2 = min(config.k2, k1)
+    fine = torch.topk(local_sc2, k2, dim=1).indices
+    rows_k2 = torch.gather(knn, 1, fine)
+    src_k2, tgt_k2 = _gather_sets(src_k1, fine), _gather_sets(tgt_k1, fine)
+    local_sc = (1.0 - _local_cross(src_k2, tgt_k2).square() / d**2).clamp(min=0.0)
+    local_sc.diagonal(dim1=1, dim2=2).zero_()
+    set_weights = leading_eigenvector(local_sc, config.power_iterations)
+    T = weighted_svd(src[used][rows_k2], tgt[used][rows_k2], set_weights)
+    return Hypotheses(T_target_source=T, seed_rows=used[seeds], used_rows=used)
+
+
+def reference_sc2pcr(src, tgt, config: Sc2PcrConfig | None = None, weights=None, generator=None) -> Sc2PcrResult:
+    """Today's ``sc2pcr``: the library's consensus and refinement on the reference hypotheses."""
+    cfg = config or Sc2PcrConfig()
+    return best_hypothesis(reference_generate_hypotheses(src, tgt, cfg, weights, generator), src, tgt, cfg, weights)
 
 
 def make_pair(folder: Path, seed: int) -> None:
@@ -52,20 +161,13 @@ def make_pair(folder: Path, seed: int) -> None:
 
 def child(args: argparse.Namespace) -> None:
     """One (estimator, N) measurement; prints one JSON line."""
-    import torch
-
-    from pipeline.labeler.sc2pcr import Sc2PcrEstimator, Sc2PcrEstimatorConfig, match_features, sc2pcr
     from pipeline.metrics import pose_errors
     from pipeline.registration import Features, Ransac, RansacConfig
 
     torch.set_num_threads(args.threads)
     data = np.load(Path(args.folder) / "pair.npz")
     source, target = Features(data["pa"], data["da"]), Features(data["pb"], data["db"])
-    if args.child == "sc2":
-        estimator = Sc2PcrEstimator(Sc2PcrEstimatorConfig(n_points=args.n))
-    elif args.child == "ransac":
-        estimator = Ransac(RansacConfig(n_points=args.n, max_iterations=args.ransac_iterations))
-    else:  # sc2 core: the N correspondences of the estimator's protocol, then sc2pcr alone
+    if args.child == "core":  # the N correspondences of the estimator's protocol, then both sc2pcr alone
         rng = np.random.default_rng(0)
         keep_a, keep_b = rng.permutation(len(source.points))[: args.n], rng.permutation(len(target.points))[: args.n]
         rows_a, rows_b = match_features(
@@ -73,13 +175,17 @@ def child(args: argparse.Namespace) -> None:
         )
         p = torch.from_numpy(source.points[keep_a][rows_a.numpy()])
         q = torch.from_numpy(target.points[keep_b][rows_b.numpy()])
+        print(json.dumps(_core(p, q, args.repeats)))
+        return
+    estimator: Sc2PcrEstimator | Ransac = (
+        Sc2PcrEstimator(Sc2PcrEstimatorConfig(n_points=args.n))
+        if args.child == "sc2"
+        else Ransac(RansacConfig(n_points=args.n, max_iterations=args.ransac_iterations))
+    )
 
     def run() -> tuple[float, np.ndarray]:
         start = time.perf_counter()
-        if args.child == "core":
-            T = sc2pcr(p, q).T_target_source.numpy()
-        else:
-            T = estimator(source, target, 0).T_target_source
+        T = estimator(source, target, 0).T_target_source
         return time.perf_counter() - start, T
 
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -88,6 +194,22 @@ def child(args: argparse.Namespace) -> None:
     times = [run()[0] for _ in range(args.repeats)]
     rre, rte = pose_errors(T, data["T"])
     print(json.dumps({"cold": cold, "time": statistics.median(times), "peak_mb": peak_mb, "rre": rre, "rte": rte}))
+
+
+def _core(p: torch.Tensor, q: torch.Tensor, repeats: int) -> dict[str, float]:
+    """sc2pcr and reference_sc2pcr alternately on the same correspondences: medians, peak RSS growth, pose gap."""
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    new = sc2pcr(p, q)  # cold run of the new one first: its peak is the growth above the features
+    peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024
+    today = reference_sc2pcr(p, q)
+    times: dict[str, list[float]] = {"time": [], "today": []}
+    for _ in range(repeats):
+        for key, run in (("time", sc2pcr), ("today", reference_sc2pcr)):
+            start = time.perf_counter()
+            run(p, q)
+            times[key].append(time.perf_counter() - start)
+    gap = float((new.T_target_source - today.T_target_source).abs().max())
+    return {k: statistics.median(v) for k, v in times.items()} | {"peak_mb": peak_mb, "max_dT": gap}
 
 
 def measure(kind: str, n: int, folder: Path, args: argparse.Namespace) -> dict[str, float]:
@@ -105,6 +227,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 4000, 8000])
     parser.add_argument("--ransac-iterations", type=int, default=4_000_000)
+    parser.add_argument("--no-ransac", action="store_true", help="skip the RANSAC column")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--child", choices=["sc2", "core", "ransac"], help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -120,18 +243,28 @@ def main() -> None:
             sizes = (len(data["pa"]), len(data["pb"]))
         print(f"pair: {SCAN.name} and its moved copy, {sizes[0]} / {sizes[1]} FPFH keypoints; {args.threads} threads")
         print(f"RANSAC: protocol settings, at most {args.ransac_iterations:,} iterations\n")
-        head = f"{'N':>6} | {'sc2 s':>7} {'cold':>6} {'peak MB':>8} {'RRE/RTE':>12} | {'core s':>7} {'peak MB':>8}"
-        head += f" | {'ransac s':>8} {'peak MB':>8} {'RRE/RTE':>12} | {'ransac/sc2':>10}"
+        head = f"{'N':>6} | {'sc2 s':>7} {'cold':>6} {'peak MB':>8} {'RRE/RTE':>12} | {'core s':>7} {'today s':>7}"
+        head += (
+            f" {'today/core':>10} {'max |dT|':>9} {'peak MB':>8} | {'ransac s':>8} {'RRE/RTE':>12} | {'ransac/sc2':>10}"
+        )
         print(head)
         print("-" * len(head))
         for n in args.sizes:
-            sc2, core, ransac = (measure(kind, n, folder, args) for kind in ("sc2", "core", "ransac"))
-            print(
+            sc2, core = measure("sc2", n, folder, args), measure("core", n, folder, args)
+            ransac = None if args.no_ransac else measure("ransac", n, folder, args)
+            line = (
                 f"{n:>6} | {sc2['time']:>7.2f} {sc2['cold']:>6.2f} {sc2['peak_mb']:>8.0f} "
-                f"{sc2['rre']:>5.2f}/{sc2['rte']:<6.2f} | {core['time']:>7.2f} {core['peak_mb']:>8.0f} | "
-                f"{ransac['time']:>8.2f} {ransac['peak_mb']:>8.0f} {ransac['rre']:>5.2f}/{ransac['rte']:<6.2f} | "
-                f"{ransac['time'] / sc2['time']:>10.2f}"
+                f"{sc2['rre']:>5.2f}/{sc2['rte']:<6.2f} | {core['time']:>7.2f} {core['today']:>7.2f} "
+                f"{core['today'] / core['time']:>10.2f} {core['max_dT']:>9.1e} {core['peak_mb']:>8.0f} | "
             )
+            if ransac is None:
+                line += f"{'-':>8} {'-':>12} | {'-':>10}"
+            else:
+                line += (
+                    f"{ransac['time']:>8.2f} {ransac['rre']:>5.2f}/{ransac['rte']:<6.2f} | "
+                    f"{ransac['time'] / sc2['time']:>10.2f}"
+                )
+            print(line, flush=True)
 
 
 if __name__ == "__main__":

@@ -3,14 +3,17 @@
 The stages, each a function of tensors on any device (the device of the inputs):
 
 1. ``compatibility``: C_ij = | ||p_i - p_j|| - ||q_i - q_j|| |, SC = clamp(1 - C^2 / d^2, 0), hard = C < d,
-   hard_tight = C < d / 2 (dense N x N, built in row chunks).
+   hard_tight = C < d / 2 (dense N x N), and the source pairs within the NMS radius, all from one pass of
+   distances in cache-sized row blocks.
 2. ``pick_seeds``: the leading eigenvector of SC by power iteration, then non-maximum suppression among
-   source points closer than the NMS radius; the ``seed_ratio * N`` best are seeds.
-3. ``second_order_compatibility``: SC2 = (hard_tight[seeds] @ hard_tight) * hard[seeds].
+   those source pairs; the ``seed_ratio * N`` best are seeds.
+3. ``second_order_compatibility``: SC2 = (hard_tight[seeds] @ hard_tight) * hard[seeds], the seeds' rows only,
+   as an exact int8 product with int32 counts (``common_neighbours``).
 4. ``generate_hypotheses``: every seed grows to its k1 most SC2-compatible correspondences, re-ranked to k2 by
-   the local SC2 inside that set; a weighted SVD (weights: leading eigenvector of the local SC) per seed.
-5. ``consensus`` / ``sc2pcr``: the hypothesis with most inliers, refined by weighted SVD on its inliers under
-   a looser threshold (``refine``), as the reference's ``post_refinement``.
+   the local SC2 inside that set; a weighted SVD (weights: leading eigenvector of the local SC) per seed. The
+   sets' local hard / SC are read from the global matrices.
+5. ``consensus`` / ``best_hypothesis``: the hypothesis with most inliers, refined by weighted SVD on its inliers
+   under a looser threshold (``refine``), as the reference's ``post_refinement``.
 
 Degenerate input (fewer than 3 correspondences, NaN / inf, identical or collinear points on either side)
 raises ``DegenerateCorrespondences`` (a ``ValueError``) naming the cause, before any heavy tensor work; a
@@ -30,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from pipeline.labeler.knn import feature_topk, mutual_mask
 from pipeline.registration import Features, RansacConfig, RegistrationResult
 
-_EXACT = "donot_use_mm_for_euclid_dist"  # cdist's matmul path loses ~0.06 m at 100 m coordinates in float32
+_BLOCK_ELEMENTS = 1 << 21  # float32 entries per block of the N x N first-order work (8 MB)
 _MATCH_CHUNK = 1024  # query rows per float64 similarity block: 1024 x 8000 is 66 MB
 
 
@@ -39,14 +42,14 @@ class DegenerateCorrespondences(ValueError):
 
 
 class Sc2PcrConfig(BaseModel):
-    """SC2-PCR with the reference implementation's KITTI settings (ZhiChen902/SC2-PCR, config_KITTI.json).
+    """SC2-PCR with KITTI settings of the reference implementation (ZhiChen902/SC2-PCR, config_KITTI.json).
 
-    Sources: inlier_threshold 0.6, d_thre 0.6, ratio 0.2, k1 30, k2 20, max_points 8000 and nms_radius 0.1
-    come from config_KITTI.json; the 1.2 m / 20-iteration refinement from ``post_refinement`` (its KITTI
-    branch). METHOD.md's "d = 0.1" is the 3DMatch value (config_3DMatch.json) and its "NMS within 0.6 m" is
-    not in any reference config; the KITTI config's d_thre = 0.6 m equals the inlier threshold, as it should
-    for 0.3 m voxels. Power iteration: METHOD.md's 20 (the reference config says 10; both stop early once the
-    vector converges, so 20 only matters where 10 has not converged).
+    Sources: inlier_threshold 0.6, ratio 0.2, k1 30, k2 20 and max_points 8000 from config_KITTI.json; the
+    1.2 m / 20-iteration refinement from ``post_refinement`` (its KITTI branch). d_thre and nms_radius: the
+    reference's current config_KITTI.json has d_thre 0.1 and nms_radius 0.6 (METHOD.md's values); the 0.6 /
+    0.1 used here are those of its older version of that file. On real pairs both settings give the same poses
+    and the same times, so the defaults stay. Power iteration: METHOD.md's 20 (the reference config says 10;
+    both stop early once the vector converges, so 20 only matters where 10 has not converged).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -72,6 +75,7 @@ class Compatibility:
     sc: torch.Tensor  # (N, N) float32 clamp(1 - C^2 / d^2, 0)
     hard: torch.Tensor  # (N, N) bool C < d
     hard_tight: torch.Tensor  # (N, N) bool C < d / 2
+    source_near: torch.Tensor  # (E, 2) int64 rows (i, j), i != j, with ||p_i - p_j|| < near_radius_m
 
 
 @dataclass(frozen=True)
@@ -116,23 +120,48 @@ def check_correspondences(src: torch.Tensor, tgt: torch.Tensor) -> None:
             raise DegenerateCorrespondences(f"the {len(points)} {name} points are collinear")
 
 
-def compatibility(src: torch.Tensor, tgt: torch.Tensor, d: float, chunk: int = 1024) -> Compatibility:
-    """SC, hard and hard_tight of correspondences src[i] <-> tgt[i], (N, 3) each; blocks of ``chunk`` rows."""
+def _distances(a: torch.Tensor, b_t: torch.Tensor, out: torch.Tensor, scratch: torch.Tensor) -> torch.Tensor:
+    """out[i, j] = ||a_i - b_j|| for a (R, 3) and b_t (3, N), coordinate by coordinate (exact, no matmul)."""
+    torch.sub(a[:, 0:1], b_t[0], out=out).square_()
+    for axis in (1, 2):
+        torch.sub(a[:, axis : axis + 1], b_t[axis], out=scratch)
+        out.addcmul_(scratch, scratch)
+    return out.sqrt_()
+
+
+def compatibility(
+    src: torch.Tensor, tgt: torch.Tensor, d: float, near_radius_m: float = 0.0, block_rows: int | None = None
+) -> Compatibility:
+    """SC, hard and hard_tight of correspondences src[i] <-> tgt[i], (N, 3) each, and the source pairs closer
+    than ``near_radius_m`` (the seeds' NMS neighbourhoods, taken from the same source distances).
+
+    Float32 on centred coordinates, in blocks of ``block_rows`` rows (default: about 2 M entries per block):
+    each block's distances and length differences are computed once and serve all four outputs.
+    """
     src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
     tgt32 = (tgt - tgt.mean(dim=0)).float()
-    n = len(src32)
-    sc = torch.empty((n, n), dtype=torch.float32, device=src.device)
-    hard = torch.empty((n, n), dtype=torch.bool, device=src.device)
-    tight = torch.empty((n, n), dtype=torch.bool, device=src.device)
-    for first in range(0, n, chunk):
-        rows = slice(first, first + chunk)
-        cross = torch.cdist(src32[rows], src32, compute_mode=_EXACT)
-        cross.sub_(torch.cdist(tgt32[rows], tgt32, compute_mode=_EXACT)).abs_()
-        torch.lt(cross, d, out=hard[rows])
-        torch.lt(cross, d / 2, out=tight[rows])
-        torch.mul(cross, cross, out=sc[rows])
-        sc[rows].mul_(-1.0 / d**2).add_(1.0).clamp_(min=0.0)
-    return Compatibility(sc, hard, tight)
+    n, device = len(src32), src.device
+    src_t, tgt_t = src32.T.contiguous(), tgt32.T.contiguous()
+    sc = torch.empty((n, n), dtype=torch.float32, device=device)
+    hard = torch.empty((n, n), dtype=torch.bool, device=device)
+    tight = torch.empty((n, n), dtype=torch.bool, device=device)
+    rows = block_rows or max(8, _BLOCK_ELEMENTS // max(n, 1))
+    cross, target, scratch = (torch.empty((rows, n), dtype=torch.float32, device=device) for _ in range(3))
+    near, one = [], torch.ones((), dtype=torch.float32, device=device)
+    for first in range(0, n, rows):
+        block = slice(first, min(first + rows, n))
+        k = block.stop - block.start
+        c, t, tmp = cross[:k], target[:k], scratch[:k]
+        _distances(src32[block], src_t, c, tmp)
+        if near_radius_m > 0:
+            near.append(torch.nonzero(c < near_radius_m) + torch.tensor([first, 0], device=device))
+        c.sub_(_distances(tgt32[block], tgt_t, t, tmp)).abs_()
+        torch.lt(c, d, out=hard[block])
+        torch.lt(c, d / 2, out=tight[block])
+        torch.addcmul(one, c, c, value=-1.0 / d**2, out=sc[block]).clamp_(min=0.0)
+    source_near = torch.cat(near) if near else torch.zeros((0, 2), dtype=torch.int64, device=device)
+    source_near = source_near[source_near[:, 0] != source_near[:, 1]]  # a row is no neighbour of itself
+    return Compatibility(sc, hard, tight, source_near)
 
 
 def leading_eigenvector(M: torch.Tensor, iterations: int) -> torch.Tensor:
@@ -154,23 +183,27 @@ def leading_eigenvector(M: torch.Tensor, iterations: int) -> torch.Tensor:
     return out if batched else out[0]
 
 
-def pick_seeds(
-    src: torch.Tensor, scores: torch.Tensor, radius_m: float, max_seeds: int, chunk: int = 1024
-) -> torch.Tensor:
-    """(S,) int64 seed rows: local maxima of ``scores`` (N,) within ``radius_m`` of src (N, 3), best first.
+def pick_seeds(scores: torch.Tensor, source_near: torch.Tensor, max_seeds: int) -> torch.Tensor:
+    """(S,) int64 seed rows: local maxima of ``scores`` (N,) among their ``source_near`` (E, 2) neighbours.
 
     As the reference: rows are ranked by score * is_local_max, so when fewer than ``max_seeds`` rows are local
     maxima the rest are filled with the remaining rows (score 0 ties keep input order).
     """
-    src32 = (src - src.mean(dim=0)).float()
-    is_max = torch.empty(len(src32), dtype=torch.bool, device=src.device)
-    for first in range(0, len(src32), chunk):
-        rows = slice(first, first + chunk)
-        near = torch.cdist(src32[rows], src32, compute_mode=_EXACT) < radius_m
-        beaten = near & (scores[None, :] > scores[rows, None])  # a neighbour scores higher
-        is_max[rows] = ~beaten.any(dim=1)
+    row, neighbour = source_near[:, 0], source_near[:, 1]
+    is_max = torch.ones_like(scores, dtype=torch.bool)
+    is_max[row[scores[neighbour] > scores[row]]] = False  # a neighbour scores higher
     ranked = torch.argsort(scores * is_max, descending=True, stable=True)
     return ranked[:max_seeds]
+
+
+def common_neighbours(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(R, N) int32 a @ b of boolean a (R, K) and b (K, N): exact counts, as an int8 product on the CPU.
+
+    Int8 products accumulate in int32 (exact); elsewhere float32 (exact below 2^24 = 16.7 M rows).
+    """
+    if a.device.type == "cpu":
+        return torch._int_mm(a.view(torch.int8), b.view(torch.int8))
+    return (a.float() @ b.float()).int()
 
 
 def second_order_compatibility(
@@ -178,16 +211,14 @@ def second_order_compatibility(
 ) -> torch.Tensor:
     """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows]: (S, N) float32 common tight neighbours.
 
-    hard, hard_tight (N, N) bool; the counts are exact in float32 (integers below 2^24).
+    hard, hard_tight (N, N) bool; only the S requested rows are computed, ``chunk`` at a time.
     """
-    tight = hard_tight.float()
-    blocks = []
+    out = torch.empty((len(rows), hard.shape[1]), dtype=torch.float32, device=hard.device)
+    tight = hard_tight.contiguous()
     for first in range(0, len(rows), chunk):
         r = rows[first : first + chunk]
-        blocks.append((tight[r] @ tight) * hard[r])
-    if not blocks:
-        return tight.new_zeros((0, tight.shape[1]))
-    return torch.cat(blocks)
+        torch.mul(common_neighbours(tight[r], tight), hard[r], out=out[first : first + chunk])
+    return out
 
 
 def weighted_svd(src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
@@ -217,18 +248,9 @@ def weighted_svd(src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor | N
     return T[0] if squeeze else T
 
 
-def _gather_sets(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """points (S, K, 3) or (N, 3) gathered by index (S, k) -> (S, k, 3)."""
-    if points.ndim == 2:
-        return points[index]
-    return torch.gather(points, 1, index[..., None].expand(-1, -1, 3))
-
-
-def _local_cross(src_sets: torch.Tensor, tgt_sets: torch.Tensor) -> torch.Tensor:
-    """(S, k, k) |length differences| within each set of (S, k, 3) correspondences."""
-    return (
-        torch.cdist(src_sets, src_sets, compute_mode=_EXACT) - torch.cdist(tgt_sets, tgt_sets, compute_mode=_EXACT)
-    ).abs()
+def _within_sets(matrix: torch.Tensor, sets: torch.Tensor) -> torch.Tensor:
+    """(S, k, k) blocks of matrix (N, N) on each set of rows sets (S, k): [s, a, b] = matrix[sets[s, a], sets[s, b]]."""
+    return matrix[sets[:, :, None], sets[:, None, :]]
 
 
 def generate_hypotheses(
@@ -242,36 +264,31 @@ def generate_hypotheses(
 
     Inputs with more than ``max_correspondences`` rows are subsampled first: the highest ``weights`` (N,) when
     given (confidences, e.g. DCRM scores), else a random subset drawn with ``generator`` (seed 0 when None).
+    The local compatibilities of the seeds' sets are read from the global ones, not recomputed.
     Raises DegenerateCorrespondences on degenerate input.
     """
     check_correspondences(src, tgt)
     used = _subsample(len(src), config.max_correspondences, weights, generator, src.device)
     p, q = src[used].float(), tgt[used].float()
-    p, q = p - p.mean(dim=0), q - q.mean(dim=0)  # float32 local work on centred points; poses use the raw ones
-    n, d, chunk = len(p), config.compatibility_m, config.chunk_rows
-    compat = compatibility(p, q, d, chunk)
-    hard, tight = compat.hard, compat.hard_tight
+    n, d = len(p), config.compatibility_m
+    compat = compatibility(p, q, d, config.nms_radius_m)
     # seeds: confident (leading eigenvector of SC) and spread out (NMS in the source)
     confidence = leading_eigenvector(compat.sc, config.power_iterations)
-    del compat  # frees SC before the float copy of hard_tight is made
-    seeds = pick_seeds(p, confidence, config.nms_radius_m, max(1, int(n * config.seed_ratio)), chunk)
-    sc2 = second_order_compatibility(hard, tight, seeds, chunk)
-    del hard, tight
+    seeds = pick_seeds(confidence, compat.source_near, max(1, int(n * config.seed_ratio)))
+    sc2 = second_order_compatibility(compat.hard, compat.hard_tight, seeds, config.chunk_rows)
     # first stage: the k1 most SC2-compatible rows of each seed, the seed itself first
     k1 = min(config.k1, n)
     sc2[torch.arange(len(seeds), device=sc2.device), seeds] = float("inf")
     knn = torch.topk(sc2, k1, dim=1).indices  # (S, k1) rows into p / q
     del sc2
-    src_k1, tgt_k1 = _gather_sets(p, knn), _gather_sets(q, knn)
     # second stage: re-rank the set by its local SC2 with the seed (common hard neighbours inside the set)
-    local_hard = (_local_cross(src_k1, tgt_k1) < d).float()  # (S, k1, k1)
+    local_hard = _within_sets(compat.hard, knn).float()  # (S, k1, k1)
     local_sc2 = (local_hard[:, :1, :] @ local_hard)[:, 0]  # (S, k1)
     k2 = min(config.k2, k1)
     fine = torch.topk(local_sc2, k2, dim=1).indices  # (S, k2) positions inside the k1 set
     rows_k2 = torch.gather(knn, 1, fine)  # (S, k2) rows into p / q
-    src_k2, tgt_k2 = _gather_sets(src_k1, fine), _gather_sets(tgt_k1, fine)
     # weights: leading eigenvector of the local first-order SC (zero diagonal), as the reference
-    local_sc = (1.0 - _local_cross(src_k2, tgt_k2).square() / d**2).clamp(min=0.0)
+    local_sc = _within_sets(compat.sc, rows_k2)
     local_sc.diagonal(dim1=1, dim2=2).zero_()
     set_weights = leading_eigenvector(local_sc, config.power_iterations)  # (S, k2)
     T = weighted_svd(src[used][rows_k2], tgt[used][rows_k2], set_weights)  # raw coordinates, float64
@@ -362,12 +379,18 @@ def sc2pcr(
     Raises DegenerateCorrespondences (a ValueError) on degenerate input.
     """
     cfg = config or Sc2PcrConfig()
-    hyps = generate_hypotheses(src, tgt, cfg, weights, generator)
-    counts = consensus(hyps, src, tgt, cfg.inlier_threshold_m).sum(dim=1)
+    return best_hypothesis(generate_hypotheses(src, tgt, cfg, weights, generator), src, tgt, cfg, weights)
+
+
+def best_hypothesis(
+    hypotheses: Hypotheses, src: torch.Tensor, tgt: torch.Tensor, config: Sc2PcrConfig, weights: torch.Tensor | None
+) -> Sc2PcrResult:
+    """SC2-PCR's last step: the hypothesis with most inliers among src[i] <-> tgt[i] (N, 3), refined."""
+    counts = consensus(hypotheses, src, tgt, config.inlier_threshold_m).sum(dim=1)
     best = int(torch.argmax(counts))  # first of the tied maxima
-    T = refine(hyps.T_target_source[best], src, tgt, cfg.refine_threshold_m, cfg.refine_iterations, weights)
-    mask = consensus(T, src, tgt, cfg.inlier_threshold_m)[0]
-    return Sc2PcrResult(T, mask, int(mask.sum()), best, hyps)
+    T = refine(hypotheses.T_target_source[best], src, tgt, config.refine_threshold_m, config.refine_iterations, weights)
+    mask = consensus(T, src, tgt, config.inlier_threshold_m)[0]
+    return Sc2PcrResult(T, mask, int(mask.sum()), best, hypotheses)
 
 
 class Sc2PcrEstimatorConfig(BaseModel):

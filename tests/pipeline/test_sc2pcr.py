@@ -1,4 +1,9 @@
-"""SC2-PCR: its stages against float64 numpy references, planted outliers, and FPFH matches on real pairs."""
+"""SC2-PCR: its stages against float64 numpy references, today's implementation (kept in the benchmark), planted
+outliers, and FPFH matches on real pairs."""
+
+import importlib.util
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +18,10 @@ from pipeline.labeler.sc2pcr import (
     DegenerateCorrespondences,
     Sc2PcrConfig,
     Sc2PcrEstimator,
+    common_neighbours,
     compatibility,
     consensus,
+    generate_hypotheses,
     leading_eigenvector,
     match_features,
     pick_seeds,
@@ -37,6 +44,17 @@ def koide(shared_data):
 
 def _as_torch(*arrays):
     return [torch.from_numpy(np.ascontiguousarray(a)) for a in arrays]
+
+
+@pytest.fixture(scope="module")
+def today():
+    """The SC2-PCR implementation before the int8 / shared-distance rewrite, as the benchmark keeps it."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_sc2pcr.py"
+    spec = importlib.util.spec_from_file_location("bench_sc2pcr", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses and pydantic look the module up by name
+    spec.loader.exec_module(module)
+    return module
 
 
 # --- weighted SVD ---------------------------------------------------------------------------------------------
@@ -106,7 +124,7 @@ def test_compatibility_matches_numpy():
     src, tgt, _, _ = _planted(rng, 90, 0.5, noise_m=0.1)
     d = 0.6
     cross, _ = _numpy_cross(src, tgt)
-    compat = compatibility(*_as_torch(src, tgt), d, chunk=32)  # several chunks
+    compat = compatibility(*_as_torch(src, tgt), d, block_rows=32)  # several blocks
     # float32 lengths of ~60 m carry ~5e-6 m of rounding, ~2e-5 in SC
     np.testing.assert_allclose(compat.sc.numpy(), np.clip(1 - cross**2 / d**2, 0, None), atol=1e-4)
     clear = np.abs(cross - d) > 1e-4
@@ -129,6 +147,23 @@ def test_second_order_compatibility_matches_numpy():
     assert expected.max() > 5
 
 
+def test_the_int8_counts_are_exact_beyond_the_int8_range():
+    # a 700-row inlier block: the tight neighbours of the inliers number ~500, common counts far above 127 / 255
+    rng = np.random.default_rng(10)
+    src, tgt, _, _ = _planted(rng, 700, 0.3, noise_m=0.02)
+    compat = compatibility(*_as_torch(src, tgt), 0.6, block_rows=64)
+    rows = torch.from_numpy(rng.choice(700, 150, replace=False))
+    tight = compat.hard_tight.numpy().astype(np.float64)
+    expected = (tight[rows.numpy()] @ tight) * compat.hard.numpy()[rows.numpy()]
+    assert expected.max() > 300
+    got = second_order_compatibility(compat.hard, compat.hard_tight, rows, chunk=64)
+    assert got.dtype == torch.float32
+    np.testing.assert_array_equal(got.numpy(), expected)
+    counts = common_neighbours(compat.hard_tight[rows], compat.hard_tight)
+    assert counts.dtype == torch.int32
+    np.testing.assert_array_equal(counts.numpy(), tight[rows.numpy()] @ tight)
+
+
 def test_leading_eigenvector_matches_eigh():
     rng = np.random.default_rng(5)
     src, tgt, _, _ = _planted(rng, 60, 0.5)
@@ -146,7 +181,11 @@ def test_pick_seeds_matches_a_numpy_nms():
     _, dist = _numpy_cross(src, src)
     is_max = np.all((scores[:, None] >= scores[None, :]) | (dist >= radius), axis=1)
     expected = np.argsort(-(scores * is_max), kind="stable")[:40]
-    seeds = pick_seeds(*_as_torch(src, scores), radius, 40, chunk=50)
+    # the NMS neighbours come from the compatibility pass over the source distances, block by block
+    near = compatibility(*_as_torch(src, src + 1.0), 0.6, near_radius_m=radius, block_rows=50).source_near
+    pairs = {tuple(pair) for pair in near.tolist()}
+    assert pairs == {(i, j) for i, j in zip(*np.nonzero(dist < radius), strict=True) if i != j}
+    seeds = pick_seeds(torch.from_numpy(scores), near, 40)
     np.testing.assert_array_equal(seeds.numpy(), expected)
     assert 5 < is_max.sum() < 40  # suppression happened and the tail is filled as in the reference
 
@@ -159,6 +198,26 @@ def test_consensus_matches_numpy_residuals():
     residual = np.linalg.norm(np.einsum("hij,nj->hni", Ts[:, :3, :3], src) + Ts[:, None, :3, 3] - tgt, axis=2)
     clear = np.abs(residual - 0.6) > 1e-6
     np.testing.assert_array_equal(mask[clear], (residual < 0.6)[clear])
+
+
+def test_hypotheses_and_poses_are_todays(today, koide):
+    """Against the implementation before the rewrite: the same seeds and winner, poses equal to 1e-8."""
+    source, _, _ = koide
+    voxels = source[voxel_downsample_indices(source, 0.3)]
+    rng = np.random.default_rng(11)
+    for n, outlier_ratio, config in ((1500, 0.9, Sc2PcrConfig()), (900, 0.7, Sc2PcrConfig(max_correspondences=600))):
+        src, tgt, _, _ = _planted(rng, n, outlier_ratio, noise_m=0.05, points=voxels)
+        p, q = _as_torch(src.astype(np.float32), tgt.astype(np.float32))
+        weights = torch.from_numpy(rng.random(n))
+        ours, theirs = sc2pcr(p, q, config, weights), today.reference_sc2pcr(p, q, config, weights)
+        np.testing.assert_array_equal(ours.hypotheses.seed_rows.numpy(), theirs.hypotheses.seed_rows.numpy())
+        np.testing.assert_allclose(
+            ours.hypotheses.T_target_source.numpy(), theirs.hypotheses.T_target_source.numpy(), atol=1e-3
+        )
+        assert ours.best_hypothesis == theirs.best_hypothesis and ours.n_inliers == theirs.n_inliers
+        np.testing.assert_allclose(ours.T_target_source.numpy(), theirs.T_target_source.numpy(), atol=1e-8)
+        hyps = generate_hypotheses(p, q, config, weights)
+        np.testing.assert_array_equal(hyps.used_rows.numpy(), theirs.hypotheses.used_rows.numpy())
 
 
 # --- end to end -----------------------------------------------------------------------------------------------
