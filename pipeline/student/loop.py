@@ -27,6 +27,7 @@ from pipeline.archives.base import Archive
 from pipeline.atomic import atomic_path
 from pipeline.fcgf import ResUNetBN2C, load_checkpoint, save_checkpoint
 from pipeline.pairs import i_max_schedule, limit_per_bin, pairs_of_archive
+from pipeline.scan_cache import ScanCache
 from pipeline.segmentation.base import Segmenter
 from pipeline.student.dataset import Unit
 from pipeline.student.ema import copy_into, ema_update
@@ -102,9 +103,11 @@ class UnsupervisedLoop:
         label_epoch: Callable[[LabelRequest], EpochLabels],
         segmenter: Segmenter | None,
         device: str = "cpu",
+        cache: ScanCache | None = None,
     ) -> None:
         self.archive, self.out, self.config = archive, Path(out_dir), config
         self.label_epoch, self.segmenter, self.device = label_epoch, segmenter, device
+        self.cache = cache  # the scan cache the labeling jobs fill; SPD reads F_sem from it
         for sub in ("teachers", "checkpoints"):
             (self.out / sub).mkdir(parents=True, exist_ok=True)
         semantic_dim = getattr(segmenter, "embedding_dim", None)
@@ -143,7 +146,7 @@ class UnsupervisedLoop:
         request = LabelRequest(epoch, i_max, self.teacher_path(epoch), self.teacher_version(epoch))
         labels = self.label_epoch(request)
         use_spd = not first_stage  # the first stage trains without SPD (the paper)
-        log = self.trainer.train_epoch(epoch, labels.units, labels.read_unit, self.segmenter, use_spd)
+        log = self.trainer.train_epoch(epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache)
         assert log is not None  # no early stop was requested
         teacher, _ = load_checkpoint(self.teacher_path(epoch), self.device)
         if first_stage:

@@ -21,11 +21,13 @@ from pipeline.archives.base import Archive
 from pipeline.atomic import atomic_path
 from pipeline.fcgf import SMALL_FCGF, FCGFConfig, HardestContrastiveConfig, ResUNetBN2C, hardest_contrastive_loss
 from pipeline.geometry import transform_points
+from pipeline.scan_cache import ScanCache, embeddings_at
 from pipeline.segmentation.base import Segmenter
 from pipeline.sparse import SparseTensor, voxelize
 from pipeline.student.dataset import LabeledScanPair, LabelStoreDataset, Unit, collate_pairs
 from pipeline.student.spd import SpdConfig, SpdDecoder, spd_loss
 from pipeline.supervised import AugmentConfig, augment_pair
+from schemas.scan import Scan
 
 STATE_FILE = "student_state.pt"
 
@@ -135,8 +137,12 @@ class StudentTrainer:
         segmenter: Segmenter | None,
         use_spd: bool,
         stop_after_steps: int | None = None,
+        cache: ScanCache | None = None,
     ) -> StudentEpochLog | None:
-        """Train on one store epoch (resuming it if it was interrupted); None when stopped early on request."""
+        """Train on one store epoch (resuming it if it was interrupted); None when stopped early on request.
+
+        SPD's targets F_sem come from the scan ``cache`` when given (the labeler's entries), else the segmenter.
+        """
         cfg, start = self.config, time.perf_counter()
         if epoch <= self.epoch_done:
             raise ValueError(f"epoch {epoch} was already trained (last finished: {self.epoch_done})")
@@ -155,7 +161,7 @@ class StudentTrainer:
         self.trained_pair_ids = []
         reg_total = spd_total = 0.0
         for batch in loader:
-            items = [self._item(p, rng, segmenter if use_spd else None) for p in batch if p.source is not None]
+            items = [self._item(p, rng, segmenter if use_spd else None, cache) for p in batch if p.source is not None]
             skipped += len(batch) - len(items)
             self.trained_pair_ids.extend(p.pair_id for p in batch if p.source is not None)
             if items:
@@ -177,7 +183,9 @@ class StudentTrainer:
             time.perf_counter() - start,
         )  # fmt: skip
 
-    def _item(self, pair: LabeledScanPair, rng: np.random.Generator, segmenter: Segmenter | None) -> _Item:
+    def _item(
+        self, pair: LabeledScanPair, rng: np.random.Generator, segmenter: Segmenter | None, cache: ScanCache | None
+    ) -> _Item:
         assert pair.source is not None and pair.target is not None
         cfg = self.config
         src, tgt, T, scale = augment_pair(
@@ -192,9 +200,9 @@ class StudentTrainer:
         empty = (torch.zeros(0, dtype=torch.int64), torch.zeros(0, 1), torch.zeros(0))
         spd_src = spd_tgt = empty
         if segmenter is not None and len(pair.spd_source_index):
-            spd_src = _spd_targets(segmenter(pair.source).embeddings, pair.spd_source_index, vox_src.point_to_voxel,
+            spd_src = _spd_targets(pair.source, segmenter, cache, pair.spd_source_index, vox_src.point_to_voxel,
                                    pair.spd_weights)  # fmt: skip
-            spd_tgt = _spd_targets(segmenter(pair.target).embeddings, pair.spd_target_index, vox_tgt.point_to_voxel,
+            spd_tgt = _spd_targets(pair.target, segmenter, cache, pair.spd_target_index, vox_tgt.point_to_voxel,
                                    pair.spd_weights)  # fmt: skip
         return _Item(
             vox_src.coords,
@@ -245,13 +253,31 @@ class StudentTrainer:
 
 
 def _spd_targets(
-    embeddings: np.ndarray, raw_index: np.ndarray, point_to_voxel: torch.Tensor, weights: np.ndarray
+    scan: Scan,
+    segmenter: Segmenter,
+    cache: ScanCache | None,
+    raw_index: np.ndarray,
+    point_to_voxel: torch.Tensor,
+    weights: np.ndarray,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(voxel rows, F_sem (S, d_sem), c_i) of SPD targets, one per voxel (the first target in it)."""
     rows = point_to_voxel.numpy()[raw_index]
     _, first = np.unique(rows, return_index=True)
     return (
         torch.from_numpy(rows[first].astype(np.int64)),
-        torch.from_numpy(embeddings[raw_index[first]].astype(np.float32)),
+        torch.from_numpy(semantic_embeddings(scan, raw_index[first], segmenter, cache).astype(np.float32)),
         torch.from_numpy(weights[first].astype(np.float32)),
     )
+
+
+def semantic_embeddings(scan: Scan, raw_index: np.ndarray, segmenter: Segmenter, cache: ScanCache | None) -> np.ndarray:
+    """F_sem (K, d_sem) of raw points ``raw_index`` (K,) of ``scan``.
+
+    SPD's targets are the labeler's voxel representatives, so the scan cache holds them; when one is not in the
+    entry (the labels came from another voxel size), the segmenter runs on the scan.
+    """
+    if cache is not None:
+        found = embeddings_at(cache.cues(scan), raw_index)
+        if found is not None:
+            return found
+    return segmenter(scan).embeddings[raw_index]

@@ -275,3 +275,36 @@ def test_a_cache_of_another_voxel_size_than_the_teacher_is_refused(tmp_path, ora
     cache = ScanCache(tmp_path, oracle, segmenter_hash("oracle", None), 0.5)
     with pytest.raises(ValueError, match=r"voxels of 0\.5 m"):
         PairLabelingRunner(teacher, make_labeler("caesar"), oracle, cache=cache)
+
+
+class CountingSegmenter:
+    """A real segmenter that counts its calls."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.calls = inner, 0
+        self.name, self.num_classes, self.embedding_dim = inner.name, inner.num_classes, inner.embedding_dim
+
+    def __call__(self, scan):
+        self.calls += 1
+        return self.inner(scan)
+
+
+def test_the_students_spd_targets_from_the_cache_equal_the_segmenters(tmp_path, oracle, scan) -> None:
+    from pipeline.student.trainer import _spd_targets, semantic_embeddings
+
+    segmenter = CountingSegmenter(oracle)
+    cache = new_cache(tmp_path, segmenter, "float32")
+    cues = cache.cues(scan)  # the labeling job filled the entry
+    calls = segmenter.calls
+    raw = cues.voxel_to_point[np.random.default_rng(1).choice(len(cues.voxel_to_point), 200, replace=False)]
+    weights = np.linspace(0, 1, len(raw), dtype=np.float32)
+    student_voxels = voxelize(scan.points, VOXEL).point_to_voxel
+    from_cache = _spd_targets(scan, segmenter, cache, raw, student_voxels, weights)
+    assert segmenter.calls == calls  # read from the entry: the segmenter did not run
+    direct = _spd_targets(scan, oracle, None, raw, student_voxels, weights)
+    for a, b in zip(from_cache, direct, strict=True):
+        assert torch.equal(a, b)
+    not_representative = np.setdiff1d(np.arange(scan.num_points), cues.voxel_to_point)[:3]
+    fallback = semantic_embeddings(scan, not_representative, segmenter, cache)
+    assert segmenter.calls == calls + 1
+    np.testing.assert_array_equal(fallback, oracle(scan).embeddings[not_representative])
