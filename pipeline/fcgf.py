@@ -4,7 +4,7 @@ checkpoints and a one-call inference helper."""
 from __future__ import annotations
 
 import pickle
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -16,7 +16,19 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from scipy.spatial import cKDTree
 from torch import nn
 
-from pipeline.sparse import SparseBatchNorm, SparseConv3d, SparseConvTranspose3d, SparseTensor, cat, relu, voxelize
+from pipeline.sparse import (
+    CoordinateManager,
+    SparseBatchNorm,
+    SparseConv3d,
+    SparseConvTranspose3d,
+    SparseTensor,
+    cat,
+    neighbour_rows,
+    relu,
+    restrict_kernel_map,
+    sparse_conv,
+    voxelize,
+)
 
 CHECKPOINT_VERSION = 1
 _CHECKPOINT_KEYS = ("schema_version", "config", "state_dict")
@@ -66,6 +78,26 @@ class BasicBlockBN(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         out = self.norm2(self.conv2(relu(self.norm1(self.conv1(x)))))
         return relu(out.replace_features(out.features + x.features))
+
+    def forward_rows(
+        self, features: Callable[[torch.Tensor], torch.Tensor], manager: CoordinateManager, rows: torch.Tensor
+    ) -> torch.Tensor:
+        """The block's output at stride-1 voxels ``rows`` (R,) only: (R, C).
+
+        ``features(input_rows)`` gives the input features (S, C) of the rows it is asked for, so callers compute
+        them only there. conv2 runs on its outputs ``rows`` and conv1 on their neighbours (kernel maps restricted
+        to those output rows), so the cost follows R, not the cloud. BatchNorm takes its statistics from the rows
+        it sees, so in training mode the result equals ``forward``'s rows when ``rows`` is every voxel; in eval
+        mode it equals them for any rows.
+        """
+        kernel_map = manager.kernel_map(1, 1, self.conv1.kernel_size)
+        rows_mid = neighbour_rows(kernel_map, rows)  # conv2's inputs (rows themselves included)
+        rows_in = neighbour_rows(kernel_map, rows_mid)  # conv1's inputs
+        x = features(rows_in)
+        hidden = sparse_conv(x, self.conv1.weight, restrict_kernel_map(kernel_map, rows_mid, rows_in))
+        hidden = torch.relu(self.norm1.norm(hidden))
+        out = self.norm2.norm(sparse_conv(hidden, self.conv2.weight, restrict_kernel_map(kernel_map, rows, rows_mid)))
+        return torch.relu(out + x[torch.searchsorted(rows_in, rows)])
 
 
 class ResUNetBN2C(nn.Module):

@@ -141,10 +141,9 @@ class CaesarLabeler:
             cues = [pair_cues(batch[i], self.dcrm_config) for i in valid]
             cue_seconds = (time.perf_counter() - start) / len(valid)
             satr = refine_batch([batch[i] for i in valid], self.config.satr, self.dcrm_config, generator, cues)
-            # the first E-step is DCRM on the teacher; SATR's cost is the rest (shared by the batch's pairs)
-            first_e_step = satr.timings[0][1] if satr.timings else 0.0
-            dcrm_seconds = cue_seconds + first_e_step / len(valid)
-            satr_seconds = (sum(s for _, s in satr.timings) - first_e_step) / len(valid)
+            # DCRM's cost is the cues and the pass that gives C_tilde; SATR's is its EM loop (shared by the batch)
+            dcrm_seconds = cue_seconds + satr.seconds("dcrm") / len(valid)
+            satr_seconds = (satr.seconds("satr_e_step") + satr.seconds("satr_m_step")) / len(valid)
             for i, pair_cue, refined in zip(valid, cues, satr.pairs, strict=True):
                 timings = (("dcrm", dcrm_seconds), ("satr", satr_seconds))
                 results[i] = self._select(batch[i], pair_cue, refined, satr.iterations, timings, generator)

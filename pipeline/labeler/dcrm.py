@@ -44,7 +44,7 @@ class DcrmConfig(BaseModel):
     )
     use_geometric: bool = Field(True, description="use s_geo = rho(p) rho(q); off: the factor is 1 (ablation)")
     use_semantic: bool = Field(True, description="use s_sem; off, or a cloud without F_sem: the factor is 1")
-    chunk: int = Field(DEFAULT_CHUNK, ge=1, description="query rows per similarity matmul and scoring block")
+    chunk: int = Field(DEFAULT_CHUNK, ge=1, description="query rows per similarity matmul of the top-K search")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -136,6 +136,14 @@ class CloudCues:
     @property
     def has_semantics(self) -> bool:
         return self.probabilities is not None
+
+    def rows(self, index: torch.Tensor) -> CloudCues:
+        """The cues of the voxels ``index`` (R,) int64, in that order."""
+
+        def pick(values: torch.Tensor | None) -> torch.Tensor | None:
+            return None if values is None else values[index]
+
+        return CloudCues(pick(self.saliency), pick(self.probabilities), pick(self.embeddings), pick(self.entropies))
 
 
 def cloud_cues(cloud: CloudInput, config: DcrmConfig) -> CloudCues:
@@ -283,17 +291,28 @@ class DcrmResult:
         return src[first], tgt[first], score[first]
 
 
-def reselect(features_src: torch.Tensor, features_tgt: torch.Tensor, cues: PairCues, config: DcrmConfig) -> DcrmMatches:
+def reselect(
+    features_src: torch.Tensor,
+    features_tgt: torch.Tensor,
+    cues: PairCues,
+    config: DcrmConfig,
+    query_rows: torch.Tensor | None = None,
+) -> DcrmMatches:
     """One direction of DCRM: top-K candidates by feature similarity, the best by c, then the threshold.
 
-    features_src (M, d), features_tgt (N, d), L2-normalised (cosine = dot product). Ties in c keep the
-    candidate most similar in feature space, so with both cues off this is the feature nearest neighbour.
+    features_src (M, d), features_tgt (N, d), L2-normalised (cosine = dot product). ``query_rows`` (Q,) int64
+    limits the queries to those source rows (default: all M); candidates are always searched among all N. Ties in
+    c keep the candidate most similar in feature space, so with both cues off this is the feature nearest neighbour.
     """
     k = min(config.k_candidates, len(features_tgt))
-    similarities, candidates = feature_topk(features_src, features_tgt, k, chunk=config.chunk)  # (M, K)
-    num_queries = len(features_src)
-    query_rows = torch.arange(num_queries, device=candidates.device)
-    scores = candidate_scores(cues.source, cues.target, candidates, chunk=config.chunk)  # c of all M x K pairs
+    if query_rows is None:
+        query_rows = torch.arange(len(features_src), device=features_src.device)
+        queries, query_cues = features_src, cues.source
+    else:
+        queries, query_cues = features_src[query_rows], cues.source.rows(query_rows)
+    similarities, candidates = feature_topk(queries, features_tgt, k, chunk=config.chunk)  # (Q, K)
+    num_queries = len(queries)
+    scores = candidate_scores(query_cues, cues.target, candidates)  # c of all Q x K pairs
     best = torch.argmax(scores, dim=1)  # the first maximum: the most similar among equal scores
     chosen_similarity = similarities.gather(1, best[:, None])[:, 0]
     keep = torch.nonzero(chosen_similarity >= config.similarity_threshold).flatten()
@@ -309,11 +328,21 @@ def reselect(features_src: torch.Tensor, features_tgt: torch.Tensor, cues: PairC
     )
 
 
-def run_dcrm(features_src: torch.Tensor, features_tgt: torch.Tensor, cues: PairCues, config: DcrmConfig) -> DcrmResult:
-    """DCRM in both directions on the given features (teacher or refined, L2-normalised), cues precomputed."""
+def run_dcrm(
+    features_src: torch.Tensor,
+    features_tgt: torch.Tensor,
+    cues: PairCues,
+    config: DcrmConfig,
+    query_rows: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> DcrmResult:
+    """DCRM in both directions on the given features (teacher or refined, L2-normalised), cues precomputed.
+
+    ``query_rows`` (source rows, target rows) limits the queries of the two directions (SATR's sampled E-steps).
+    """
+    rows_src, rows_tgt = query_rows if query_rows is not None else (None, None)
     with torch.no_grad():
-        forward = reselect(features_src, features_tgt, cues, config)
-        backward = reselect(features_tgt, features_src, cues.reversed(), config)
+        forward = reselect(features_src, features_tgt, cues, config, rows_src)
+        backward = reselect(features_tgt, features_src, cues.reversed(), config, rows_tgt)
     return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
 
 

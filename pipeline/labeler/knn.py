@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import torch
 
-DEFAULT_CHUNK = 4096  # query rows per matmul: 4096 x 20k float32 similarities is 320 MB
+# query rows per matmul: 256 x 20k float32 similarities (20 MB) stay in cache for topk; 4096-row blocks (320 MB)
+# made matmul + top-5 about 1.7x slower on this project's CPU machine (one thread, 20k x 20k, d = 32)
+DEFAULT_CHUNK = 256
 
 
 def feature_topk(

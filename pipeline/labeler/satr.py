@@ -6,8 +6,14 @@ trained on that batch alone in an EM loop around DCRM, used, and thrown away:
 
 - E-step: DCRM on the current refined features (module frozen, no gradient) gives C_hat and its candidate sets.
 - M-step: a few SGD steps on L_SATR = R_P + R_Q + L_rerank + L_rec with C_hat held fixed.
-- Stop when the batch's AR changes by less than ``ar_tolerance`` or after ``max_iterations`` M-steps; the last
-  E-step (on the final features) is the final DCRM pass, the proposals C_tilde.
+- Stop when the batch's AR changes by less than ``ar_tolerance`` or after ``max_iterations`` M-steps; a final
+  DCRM pass over every voxel on the final features gives the proposals C_tilde.
+
+The cost follows what the losses use: the E-steps inside the loop query a fixed random sample of voxels per
+direction (``query_sample``; candidates are still searched among every voxel), each M-step trains L_rerank on a
+random part of that C_hat (``training_queries``) with the refiner evaluated on those queries and their candidate
+sets only, and L_rec on a sample of voxels per cloud (``reconstruction_sample``), with Phi_g's sparse block
+computed only where those rows need it. With the three set to 0 every voxel is used.
 
 Choices the paper leaves open are fields of ``SatrConfig`` or are stated in the docstrings below.
 """
@@ -17,7 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -59,6 +65,26 @@ class SatrConfig(BaseModel):
     steps_per_iteration: int = Field(10, ge=1, description="SGD steps per M-step (ours)")
     max_iterations: int = Field(5, ge=1, description="most M-steps (EM iterations) per batch")
     ar_tolerance: float = Field(0.005, ge=0, description="stop when the batch AR changes by less than this")
+    query_sample: int = Field(
+        4096,
+        ge=0,
+        description="query voxels per direction and pair of the E-steps inside the loop: drawn once per batch, so "
+        "successive ARs compare the same voxels (AR before SATR is theirs); large enough that the AR change of "
+        "the stop rule is not sampling noise. The final pass, which gives C_tilde, queries every voxel. 0: every "
+        "voxel in every E-step (ours)",
+    )
+    training_queries: int = Field(
+        1024,
+        ge=0,
+        description="pairs of C_hat per direction and pair that an M-step trains on, redrawn every M-step from "
+        "the E-step's C_hat; the refiner runs on them and their candidate sets only. 0: all of C_hat (ours)",
+    )
+    reconstruction_sample: int = Field(
+        512,
+        ge=0,
+        description="voxels per cloud on which L_rec is taken, redrawn every M-step; Phi_g's block runs only "
+        "where they need it. 0: every voxel (ours)",
+    )
     residual_channels: int = Field(24, ge=1, description="width of Phi_g's shared latent space and ResBlock (ours)")
     refiner_hidden: int = Field(128, ge=1, description="hidden width of f_omega's two-layer MLP (ours)")
     bn_momentum: float = Field(0.05, gt=0, le=1, description="BatchNorm momentum of the ResBlock (FCGF's)")
@@ -113,18 +139,40 @@ class SatrModule(nn.Module):
         self, features_geo: torch.Tensor, features_sem: torch.Tensor | None, manager: CoordinateManager | None
     ) -> SatrOutput:
         """features_geo (N, d_geo), features_sem (N, d_sem) on the voxels of ``manager.coords(1)`` (N, 4)."""
-        refined_input = features_geo
-        reconstruction = None
-        if self.has_residual:
-            if features_sem is None or manager is None:
-                raise ValueError("the residual extractor needs features_sem and the voxel coordinates")
-            latent = self.w_sem(features_sem) - self.w_geo(features_geo)  # shared latent space (N, width)
-            h_g = self.w_out(self.f_psi(SparseTensor(latent, 1, manager)).features)  # (N, d_geo)
-            gate = torch.tanh(self.alpha)
-            reconstruction = self.f_phi(features_geo + gate.detach() * h_g)
-            refined_input = features_geo + gate * h_g.detach()  # h_r
-        refined = refined_input + self.omega_out(torch.relu(self.omega_hidden(refined_input)))
-        return SatrOutput(refined=refined, reconstruction=reconstruction)
+        h_g = self.residual(features_geo, features_sem, manager) if self.has_residual else None
+        reconstruction = None if h_g is None else self.reconstruct(features_geo, h_g)
+        return SatrOutput(refined=self.refine(features_geo, h_g), reconstruction=reconstruction)
+
+    def residual(
+        self,
+        features_geo: torch.Tensor,
+        features_sem: torch.Tensor | None,
+        manager: CoordinateManager | None,
+        rows: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """h_g (eq. high) at the voxels ``rows`` (R,) int64, default every voxel: (R, d_geo).
+
+        features_geo (N, d_geo), features_sem (N, d_sem) on the voxels of ``manager.coords(1)``; with ``rows`` the
+        shared latent space and f_psi are computed only where those rows need them (``BasicBlockBN.forward_rows``).
+        """
+        if features_sem is None or manager is None:
+            raise ValueError("the residual extractor needs features_sem and the voxel coordinates")
+
+        def latent(index: torch.Tensor | slice) -> torch.Tensor:  # the shared latent space (S, width)
+            return self.w_sem(features_sem[index]) - self.w_geo(features_geo[index])
+
+        if rows is None:
+            return self.w_out(self.f_psi(SparseTensor(latent(slice(None)), 1, manager)).features)
+        return self.w_out(self.f_psi.forward_rows(latent, manager, rows))
+
+    def refine(self, features_geo: torch.Tensor, h_g: torch.Tensor | None) -> torch.Tensor:
+        """F_refined = h_r + f_omega(h_r), h_r = F_geo + tanh(alpha) sg(h_g) (eq. low), row by row (R, d_geo)."""
+        refined_input = features_geo if h_g is None else features_geo + torch.tanh(self.alpha) * h_g.detach()
+        return refined_input + self.omega_out(torch.relu(self.omega_hidden(refined_input)))
+
+    def reconstruct(self, features_geo: torch.Tensor, h_g: torch.Tensor) -> torch.Tensor:
+        """f_phi(F_geo + sg(tanh(alpha)) h_g) (eq. recon_loss), row by row: (R, d_sem)."""
+        return self.f_phi(features_geo + torch.tanh(self.alpha).detach() * h_g)
 
 
 def num_parameters(module: nn.Module) -> int:
@@ -266,14 +314,20 @@ def refine_batch(
 ) -> SatrResult:
     """Algorithm 1 on a batch of pairs: one fresh adapter, trained jointly on every pair, then discarded.
 
-    ``generator`` (a CPU torch.Generator) seeds the adapter and the 'reg' loss's sampling: equal generator states
-    give equal results. ``cues`` (one per pair, from ``dcrm.pair_cues``) avoid recomputing saliency. Choices:
-    the first E-step runs on the teacher's features themselves (the zero-initialised adapter returns them exactly);
-    refined features are L2-normalised before DCRM, the losses and the result, since the paper's s is a cosine
-    and the teacher's FCGF features are unit vectors; the loss of a batch is the mean over its pairs of
-    R_P + R_Q + L_rerank(P->Q) + L_rerank(Q->P) + L_rec^P + L_rec^Q; the BatchNorm of f_psi always uses the
-    statistics of the whole batch (the adapter only ever sees this batch); one OneCycle schedule spans
-    max_iterations x steps_per_iteration SGD steps (an early stop leaves it unfinished).
+    ``generator`` (a CPU torch.Generator) seeds the adapter, the voxel samples and the 'reg' loss's sampling: equal
+    generator states give equal results. ``cues`` (one per pair, from ``dcrm.pair_cues``) avoid recomputing
+    saliency. Choices: the first E-step runs on the teacher's features themselves (the zero-initialised adapter
+    returns them exactly); refined features are L2-normalised before DCRM, the losses and the result, since the
+    paper's s is a cosine and the teacher's FCGF features are unit vectors; the loss of a batch is the mean over
+    its pairs of R_P + R_Q + L_rerank(P->Q) + L_rerank(Q->P) + L_rec^P + L_rec^Q; within an M-step the refiner
+    reads h_g as the E-step computed it (the paper's stop-gradients make the two modules' updates an alternating
+    optimisation, "each loss updates one module while treating the other as fixed"), while L_rec trains Phi_g at
+    its current parameters; the BatchNorm of f_psi uses the statistics of the voxels it is run on (every voxel of
+    the batch in the E-steps); one OneCycle schedule spans max_iterations x steps_per_iteration SGD steps (an
+    early stop leaves it unfinished).
+
+    Timings: "satr_e_step" and "satr_m_step" for the loop (the first E-step on the teacher included), "dcrm" for
+    the pass over every voxel that gives C_tilde (the only pass when SATR is off).
     """
     if not batch:
         return SatrResult((), 0, True, (), (), (), 0)
@@ -281,22 +335,16 @@ def refine_batch(
     if len(pair_cue_list) != len(batch):
         raise ValueError(f"cues must hold one entry per pair ({len(batch)}), got {len(pair_cue_list)}")
     timings: list[tuple[str, float]] = []
-
-    # E-step 0 on the teacher's features
-    start = time.perf_counter()
-    teacher_results = [
-        run_dcrm(pair.source.features, pair.target.features, pair_cue, dcrm_config)
-        for pair, pair_cue in zip(batch, pair_cue_list, strict=True)
-    ]
-    timings.append(("satr_e_step", time.perf_counter() - start))
-    ar_teacher = [result.average_rank for result in teacher_results]
-    history = [_batch_rank(teacher_results)]
+    teacher = [(pair.source.features, pair.target.features) for pair in batch]
     if not config.enabled:
+        start = time.perf_counter()
+        results = _dcrm_all(teacher, pair_cue_list, dcrm_config, [None] * len(batch))
+        timings.append(("dcrm", time.perf_counter() - start))
         pairs = tuple(
-            SatrPairResult(pair.source.features, pair.target.features, result, ar, ar)
-            for pair, result, ar in zip(batch, teacher_results, ar_teacher, strict=True)
+            SatrPairResult(features_src, features_tgt, result, result.average_rank, result.average_rank)
+            for (features_src, features_tgt), result in zip(teacher, results, strict=True)
         )
-        return SatrResult(pairs, 0, False, tuple(history), (), tuple(timings), 0)
+        return SatrResult(pairs, 0, False, (_batch_rank(results),), (), tuple(timings), 0)
 
     stacked = _stack(batch, config.use_residual_extractor)
     module = build_module(stacked.d_geo, stacked.d_sem, config, generator).to(stacked.features_geo.device)
@@ -305,43 +353,124 @@ def refine_batch(
     schedule = torch.optim.lr_scheduler.OneCycleLR(
         optimiser, max_lr=config.lr, total_steps=config.max_iterations * config.steps_per_iteration
     )
-    results, refined = teacher_results, [(pair.source.features, pair.target.features) for pair in batch]
+    queries = [_query_sample(pair, config.query_sample, generator) for pair in batch]
+
+    # E-step 0 on the teacher's features, and h_g of the fresh adapter for the first M-step's refiner
+    start = time.perf_counter()
+    with torch.no_grad():
+        h_g = _residual_everywhere(module, stacked)
+    results = _dcrm_all(teacher, pair_cue_list, dcrm_config, queries)
+    timings.append(("satr_e_step", time.perf_counter() - start))
+    ar_before = [result.average_rank for result in results]
+    history = [_batch_rank(results)]
+    refined = teacher
     losses: list[float] = []
     iterations, converged = 0, False
     while iterations < config.max_iterations:
         # M-step: C_hat and the candidate sets fixed
         start = time.perf_counter()
+        reconstruction_rows = _reconstruction_sample(stacked, config.reconstruction_sample, generator)
+        training = [_training_subset(result, config.training_queries, generator) for result in results]
         for _ in range(config.steps_per_iteration):
             optimiser.zero_grad(set_to_none=True)
-            loss = _satr_loss(module, stacked, batch, results, config, generator)
+            loss = _satr_loss(module, stacked, training, h_g, reconstruction_rows, config, generator)
             loss.backward()
             optimiser.step()
             schedule.step()
         losses.append(float(loss.detach()))
         iterations += 1
         timings.append(("satr_m_step", time.perf_counter() - start))
-        # E-step: DCRM on the refined features, the adapter frozen
+        # E-step: DCRM on the refined features of every voxel, the adapter frozen
         start = time.perf_counter()
         with torch.no_grad():
-            refined = _split(
-                F.normalize(module(stacked.features_geo, stacked.features_sem, stacked.manager).refined), stacked
-            )
-        results = [
-            run_dcrm(features_src, features_tgt, pair_cue, dcrm_config)
-            for (features_src, features_tgt), pair_cue in zip(refined, pair_cue_list, strict=True)
-        ]
+            h_g = _residual_everywhere(module, stacked)
+            refined = _split(F.normalize(module.refine(stacked.features_geo, h_g)), stacked)
+        results = _dcrm_all(refined, pair_cue_list, dcrm_config, queries)
         timings.append(("satr_e_step", time.perf_counter() - start))
         history.append(_batch_rank(results))
         if _settled(history[-2], history[-1], config.ar_tolerance):
             converged = True
             break
+    # the final pass over every voxel gives C_tilde (pairs whose E-steps already queried every voxel keep theirs)
+    start = time.perf_counter()
+    results = [
+        result if rows is None else run_dcrm(features_src, features_tgt, cue, dcrm_config)
+        for (features_src, features_tgt), cue, rows, result in zip(
+            refined, pair_cue_list, queries, results, strict=True
+        )
+    ]
+    timings.append(("dcrm", time.perf_counter() - start))
     pairs = tuple(
         SatrPairResult(features_src, features_tgt, result, ar, result.average_rank)
-        for (features_src, features_tgt), result, ar in zip(refined, results, ar_teacher, strict=True)
+        for (features_src, features_tgt), result, ar in zip(refined, results, ar_before, strict=True)
     )
     return SatrResult(
         pairs, iterations, converged, tuple(history), tuple(losses), tuple(timings), num_parameters(module)
     )
+
+
+QueryRows = tuple[torch.Tensor, torch.Tensor] | None  # a pair's sampled query rows (source, target); None: all
+
+
+def _query_sample(pair: PairInput, size: int, generator: torch.Generator) -> QueryRows:
+    """``size`` random voxel rows of each cloud, ascending; None when ``size`` is 0 or covers both clouds."""
+    counts = (pair.source.num_voxels, pair.target.num_voxels)
+    if size == 0 or max(counts) <= size:
+        return None
+    device = pair.source.features.device
+    rows = [torch.sort(torch.randperm(n, generator=generator)[:size]).values.to(device) for n in counts]
+    return rows[0], rows[1]
+
+
+def _training_subset(result: DcrmResult, size: int, generator: torch.Generator) -> DcrmResult:
+    """``size`` random pairs of C_hat of each direction (with their candidate sets); all when fewer or size is 0."""
+
+    def subset(matches: DcrmMatches) -> DcrmMatches:
+        if size == 0 or matches.num_matches <= size:
+            return matches
+        keep = torch.randperm(matches.num_matches, generator=generator)[:size].to(matches.src_rows.device)
+        return replace(
+            matches,
+            src_rows=matches.src_rows[keep],
+            tgt_rows=matches.tgt_rows[keep],
+            ranks=matches.ranks[keep],
+            scores=matches.scores[keep],
+            similarities=matches.similarities[keep],
+            candidates=matches.candidates[keep],
+            candidate_scores=matches.candidate_scores[keep],
+        )
+
+    return DcrmResult(subset(result.forward), subset(result.backward), result.average_rank)
+
+
+def _reconstruction_sample(stacked: _Stacked, size: int, generator: torch.Generator) -> torch.Tensor | None:
+    """Stacked rows (R,) ascending: ``size`` random voxels of every cloud; None (every voxel) when size is 0 or
+    covers every cloud."""
+    counts = [b - a for a, b in zip(stacked.offsets[:-1], stacked.offsets[1:], strict=True)]
+    if size == 0 or max(counts) <= size:
+        return None
+    rows = [torch.randperm(n, generator=generator)[:size] + a for n, a in zip(counts, stacked.offsets, strict=False)]
+    return torch.sort(torch.cat(rows)).values.to(stacked.features_geo.device)
+
+
+def _residual_everywhere(module: SatrModule, stacked: _Stacked) -> torch.Tensor | None:
+    """h_g (N, d_geo) at every voxel of the batch; None without the residual extractor."""
+    if not module.has_residual:
+        return None
+    return module.residual(stacked.features_geo, stacked.features_sem, stacked.manager)
+
+
+def _dcrm_all(
+    features: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    cues: Sequence[PairCues],
+    config: DcrmConfig,
+    queries: Sequence[QueryRows],
+) -> list[DcrmResult]:
+    """DCRM of every pair on its (source, target) features, querying each pair's sampled rows."""
+    return [
+        run_dcrm(features_src, features_tgt, cue, config, rows)
+        for (features_src, features_tgt), cue, rows in zip(features, cues, queries, strict=True)
+    ]
 
 
 @dataclass(frozen=True, eq=False)
@@ -357,6 +486,15 @@ class _Stacked:
     @property
     def d_geo(self) -> int:
         return int(self.features_geo.shape[1])
+
+    @property
+    def num_voxels(self) -> int:
+        return self.offsets[-1]
+
+    def rows_of(self, cloud: int) -> torch.Tensor:
+        """(M_c,) the stacked rows of cloud ``cloud``."""
+        first, stop = self.offsets[cloud], self.offsets[cloud + 1]
+        return torch.arange(first, stop, device=self.features_geo.device)
 
     @property
     def d_sem(self) -> int | None:
@@ -400,20 +538,34 @@ def _split(features: torch.Tensor, stacked: _Stacked) -> list[tuple[torch.Tensor
 def _satr_loss(
     module: SatrModule,
     stacked: _Stacked,
-    batch: Sequence[PairInput],
     results: Sequence[DcrmResult],
+    h_g: torch.Tensor | None,
+    reconstruction_rows: torch.Tensor | None,
     config: SatrConfig,
     generator: torch.Generator,
 ) -> torch.Tensor:
-    """L_SATR (eq. full_loss) of the batch: the mean over pairs of R_P + R_Q + L_rerank + L_rec."""
-    output = module(stacked.features_geo, stacked.features_sem, stacked.manager)
-    unit = _split(F.normalize(output.refined, dim=1), stacked)
-    total = output.refined.new_zeros(())
-    for index, ((unit_src, unit_tgt), result) in enumerate(zip(unit, results, strict=True)):
+    """L_SATR (eq. full_loss) of the batch: the mean over pairs of R_P + R_Q + L_rerank + L_rec.
+
+    The refiner runs on the rows the losses read: the queries of C_hat and their candidate sets (every voxel for
+    the 'reg' loss, which samples its own pool); R_P and R_Q are the volume of those rows of each cloud; L_rec is
+    taken on ``reconstruction_rows`` (None: every voxel). ``h_g`` (N, d_geo) is the E-step's, read by the refiner.
+    """
+    rows = _rows_read(stacked, results, config)
+    unit = F.normalize(module.refine(stacked.features_geo[rows], None if h_g is None else h_g[rows]), dim=1)
+    lookup = torch.full((stacked.num_voxels,), -1, dtype=torch.int64, device=rows.device)
+    lookup[rows] = torch.arange(len(rows), device=rows.device)
+    total = unit.new_zeros(())
+    for index, result in enumerate(results):
+        first_src, first_tgt = stacked.offsets[2 * index], stacked.offsets[2 * index + 1]
         if config.loss == "rerank":
-            total = total + rerank_loss(unit_src, unit_tgt, result.forward, config.tau)
-            total = total + rerank_loss(unit_tgt, unit_src, result.backward, config.tau)
+            # the matches with their rows moved to the rows of ``unit``
+            forward = replace(result.forward, src_rows=lookup[result.forward.src_rows + first_src],
+                              candidates=lookup[result.forward.candidates + first_tgt])  # fmt: skip
+            backward = replace(result.backward, src_rows=lookup[result.backward.src_rows + first_tgt],
+                               candidates=lookup[result.backward.candidates + first_src])  # fmt: skip
+            total = total + rerank_loss(unit, unit, forward, config.tau) + rerank_loss(unit, unit, backward, config.tau)
         else:
+            unit_src, unit_tgt = (unit[lookup[stacked.rows_of(2 * index + side)]] for side in (0, 1))
             pairs = torch.cat(
                 [
                     torch.stack([result.forward.src_rows, result.forward.tgt_rows], dim=1),
@@ -425,14 +577,37 @@ def _satr_loss(
                 unit_src, unit_tgt, positions_src, positions_tgt, pairs, config.contrastive, generator
             )
         if config.use_volume_regulariser:
-            total = total + volume_regulariser(unit_src, config.gamma, config.eps)
-            total = total + volume_regulariser(unit_tgt, config.gamma, config.eps)
-    if output.reconstruction is not None and stacked.features_sem is not None:
-        # L_rec^P + L_rec^Q of every pair; the division below makes it a mean over pairs
-        rows = zip(stacked.offsets[:-1], stacked.offsets[1:], strict=True)
-        per_cloud = [reconstruction_loss(stacked.features_sem[a:b], output.reconstruction[a:b]) for a, b in rows]
+            for cloud in (2 * index, 2 * index + 1):
+                in_cloud = (rows >= stacked.offsets[cloud]) & (rows < stacked.offsets[cloud + 1])
+                total = total + volume_regulariser(unit[in_cloud], config.gamma, config.eps)
+    if module.has_residual and stacked.features_sem is not None:
+        # L_rec^P + L_rec^Q of every pair on the sampled rows; the division below makes it a mean over pairs
+        h_sample = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager, reconstruction_rows)
+        sampled = reconstruction_rows
+        if sampled is None:
+            sampled = torch.arange(stacked.num_voxels, device=h_sample.device)
+        reconstruction = module.reconstruct(stacked.features_geo[sampled], h_sample)
+        cloud_of_row = torch.bucketize(sampled, torch.tensor(stacked.offsets[1:], device=sampled.device), right=True)
+        per_cloud = [
+            reconstruction_loss(stacked.features_sem[sampled[cloud_of_row == c]], reconstruction[cloud_of_row == c])
+            for c in range(len(stacked.offsets) - 1)
+        ]
         total = total + torch.stack(per_cloud).sum()
-    return total / len(batch)
+    return total / len(results)
+
+
+def _rows_read(stacked: _Stacked, results: Sequence[DcrmResult], config: SatrConfig) -> torch.Tensor:
+    """Stacked rows (R,) ascending that the refiner losses read: queries and candidates of C_hat of both
+    directions of every pair ('reg': every voxel)."""
+    if config.loss != "rerank":
+        return torch.arange(stacked.num_voxels, device=stacked.features_geo.device)
+    parts = []
+    for index, result in enumerate(results):
+        first_src, first_tgt = stacked.offsets[2 * index], stacked.offsets[2 * index + 1]
+        for matches, first_query, first_candidate in ((result.forward, first_src, first_tgt),
+                                                      (result.backward, first_tgt, first_src)):  # fmt: skip
+            parts += [matches.src_rows + first_query, matches.candidates.reshape(-1) + first_candidate]
+    return torch.unique(torch.cat(parts))
 
 
 def _batch_rank(results: Sequence[DcrmResult]) -> float:

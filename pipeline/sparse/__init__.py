@@ -1,7 +1,13 @@
 """Exact sparse 3-D convolution in plain PyTorch (CPU or any device): voxelisation, kernel maps, layers."""
 
 from pipeline.sparse.conv import sparse_conv
-from pipeline.sparse.kernel_map import KernelMap, build_kernel_map, kernel_offsets
+from pipeline.sparse.kernel_map import (
+    KernelMap,
+    build_kernel_map,
+    kernel_offsets,
+    neighbour_rows,
+    restrict_kernel_map,
+)
 from pipeline.sparse.nn import (
     SparseBatchNorm,
     SparseConv3d,
@@ -25,7 +31,9 @@ __all__ = [
     "build_kernel_map",
     "cat",
     "kernel_offsets",
+    "neighbour_rows",
     "relu",
+    "restrict_kernel_map",
     "sparse_conv",
     "voxelize",
     "voxelize_batch",

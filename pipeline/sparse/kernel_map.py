@@ -144,3 +144,30 @@ def build_kernel_map(
         counts.append(torch.bincount(dz_of_pair, minlength=kernel_size))
     offset_counts = tuple(torch.cat(counts).tolist())
     return KernelMap(torch.cat(in_parts), torch.cat(out_parts), offset_counts, identity_offset, num_in, num_out)
+
+
+def restrict_kernel_map(kernel_map: KernelMap, out_rows: torch.Tensor, in_rows: torch.Tensor) -> KernelMap:
+    """The pairs of ``kernel_map`` whose output is one of ``out_rows``, re-indexed to the given row subsets.
+
+    out_rows (R,) int64 distinct output rows, in_rows (S,) int64 distinct input rows that must hold every input
+    neighbour of out_rows (``neighbour_rows`` gives them). Output row j of the result is out_rows[j], input row i is
+    in_rows[i]: convolving features_in[in_rows] over the result equals rows out_rows of the full convolution. The
+    identity offset is stored explicitly (its pairs are no longer (r, r)).
+    """
+    table = kernel_map.neighbour_table[out_rows]  # (R, K) full input rows, num_in where missing
+    position = torch.full((kernel_map.num_in + 1,), -1, dtype=torch.int64, device=table.device)
+    position[in_rows] = torch.arange(len(in_rows), device=table.device)
+    by_offset = table.T  # (K, R): grouped by offset, outputs ascending within each
+    found = by_offset < kernel_map.num_in
+    in_index = position[by_offset[found]]
+    if bool((in_index < 0).any()):
+        raise ValueError("in_rows must hold every input neighbour of out_rows")
+    out_index = torch.arange(len(out_rows), device=table.device).expand_as(by_offset)[found]
+    offset_counts = tuple(found.sum(dim=1).tolist())
+    return KernelMap(in_index, out_index, offset_counts, None, len(in_rows), len(out_rows))
+
+
+def neighbour_rows(kernel_map: KernelMap, out_rows: torch.Tensor) -> torch.Tensor:
+    """(S,) int64 ascending: every input row that some output row of ``out_rows`` reads."""
+    table = kernel_map.neighbour_table[out_rows]
+    return torch.unique(table[table < kernel_map.num_in])

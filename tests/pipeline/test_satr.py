@@ -172,6 +172,7 @@ def test_satr_lowers_ar_on_a_noisy_teacher_with_informative_semantics(noisy_pair
     result = refine_batch([noisy_pair], SatrConfig(), SEMANTIC_DCRM, torch.Generator().manual_seed(0))
     (pair_result,) = result.pairs
     before = dcrm(noisy_pair, SEMANTIC_DCRM)
+    # the E-steps query every voxel of these small clouds (query_sample is larger), so AR before is the teacher's
     assert pair_result.ar_before == pytest.approx(before.average_rank) == pytest.approx(result.ar_history[0])
     assert pair_result.ar_after == pytest.approx(result.ar_history[-1])
     positions = (noisy_pair.source.positions, noisy_pair.target.positions)
@@ -190,7 +191,9 @@ def test_satr_lowers_ar_on_a_noisy_teacher_with_informative_semantics(noisy_pair
 
 def test_satr_with_both_cues_moves_true_matches_up_the_candidate_lists(noisy_pair, scans):
     T_target_source = scans[2]
-    config = SatrConfig(max_iterations=3)
+    # three iterations whatever the AR change: under OneCycle's warm-up the first M-step moves AR by a few
+    # thousandths or a few tenths depending on the seed, so the stop rule alone may end the loop there
+    config = SatrConfig(max_iterations=3, ar_tolerance=0.0)
     (pair_result,) = refine_batch([noisy_pair], config, DcrmConfig(), torch.Generator().manual_seed(0)).pairs
     positions = (noisy_pair.source.positions, noisy_pair.target.positions)
     before = average_rank_gt(dcrm(noisy_pair, DcrmConfig()).forward, *positions, T_target_source, VOXEL_M)
@@ -269,3 +272,53 @@ def test_the_residual_extractor_needs_semantics(scans):
         torch.Generator().manual_seed(0),
     )
     assert result.iterations == 1
+
+
+def test_with_the_samples_off_every_e_step_queries_every_voxel(noisy_pair):
+    config = SatrConfig(
+        max_iterations=2, steps_per_iteration=3, query_sample=0, training_queries=0, reconstruction_sample=0
+    )
+    result = refine_batch([noisy_pair], config, SEMANTIC_DCRM, torch.Generator().manual_seed(0))
+    (pair_result,) = result.pairs
+    assert pair_result.ar_before == result.ar_history[0] == dcrm(noisy_pair, SEMANTIC_DCRM).average_rank
+    assert pair_result.ar_after == result.ar_history[-1]
+    assert result.seconds("dcrm") >= 0 and pair_result.dcrm.forward.num_queries == noisy_pair.source.num_voxels
+
+
+def test_sampled_e_and_m_steps_lower_ar_like_the_full_ones(noisy_pair):
+    full = SatrConfig(max_iterations=3, query_sample=0, training_queries=0, reconstruction_sample=0)
+    sampled = SatrConfig(max_iterations=3, query_sample=1000, training_queries=300, reconstruction_sample=100)
+    runs = {
+        name: refine_batch([noisy_pair], config, SEMANTIC_DCRM, torch.Generator().manual_seed(0))
+        for name, config in (("full", full), ("sampled", sampled))
+    }
+    for name, run in runs.items():
+        (pair_result,) = run.pairs
+        assert pair_result.ar_after < pair_result.ar_before - 0.3, name
+        assert pair_result.dcrm.forward.num_queries == noisy_pair.source.num_voxels, name  # the final pass
+    assert runs["sampled"].pairs[0].ar_before == runs["sampled"].ar_history[0]
+    assert abs(runs["full"].pairs[0].ar_after - runs["sampled"].pairs[0].ar_after) < 0.2
+
+
+@pytest.mark.parametrize("train_mode", [False, True])
+def test_phi_g_on_some_rows_equals_phi_g_everywhere_on_those_rows(noisy_pair, train_mode):
+    features_geo, features_sem, manager = stacked_inputs(noisy_pair)
+    module = build_module(32, features_sem.shape[1], SatrConfig(), torch.Generator().manual_seed(0)).double()
+    geo, sem = features_geo.double(), features_sem.double()
+    with torch.no_grad():  # a trained-looking block: non-trivial BatchNorm statistics
+        for norm in (module.f_psi.norm1.norm, module.f_psi.norm2.norm):
+            norm.running_mean.uniform_(-0.5, 0.5)
+            norm.running_var.uniform_(0.5, 2.0)
+    module.train(train_mode)
+    everywhere = module.residual(geo, sem, manager)
+    # BatchNorm takes batch statistics in training mode, so there the rows must be every voxel
+    count = len(geo) if train_mode else len(geo) // 7
+    rows = torch.sort(torch.randperm(len(geo), generator=torch.Generator().manual_seed(2))[:count]).values
+    restricted = module.residual(geo, sem, manager, rows)
+    torch.testing.assert_close(restricted, everywhere[rows], rtol=1e-10, atol=1e-10)
+    # the gradient of L_rec on those rows reaches Phi_g's parameters as through the full block
+    grads = [
+        torch.autograd.grad(module.reconstruct(geo[rows], h).square().sum(), module.f_psi.conv1.weight)[0]
+        for h in (restricted, module.residual(geo, sem, manager)[rows])
+    ]
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-9)

@@ -15,6 +15,8 @@ from pipeline.sparse import (
     SparseConvTranspose3d,
     SparseTensor,
     kernel_offsets,
+    neighbour_rows,
+    restrict_kernel_map,
     sparse_conv,
 )
 
@@ -226,3 +228,33 @@ def test_layers_reject_bad_arguments() -> None:
         sparse_conv(torch.zeros(kernel_map.num_in, 4), torch.zeros(9, 4, 4), kernel_map)
     with pytest.raises(ValueError, match="features_in must have shape"):
         sparse_conv(torch.zeros(3, 4), torch.zeros(27, 4, 4), kernel_map)
+
+
+@pytest.mark.parametrize(("kernel_size", "channels_in"), [(3, 6), (3, 40), (5, 3)])
+def test_a_map_restricted_to_some_output_rows_gives_those_rows_of_the_full_conv(kernel_size, channels_in):
+    coords = random_coords(7, extent=11)
+    manager = CoordinateManager(coords)
+    full_map = manager.kernel_map(1, 1, kernel_size)
+    gen = torch.Generator().manual_seed(1)
+    features = torch.randn(len(coords), channels_in, generator=gen, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(kernel_size**3, channels_in, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    out_rows = torch.sort(torch.randperm(len(coords), generator=gen)[: len(coords) // 5]).values
+    in_rows = neighbour_rows(full_map, out_rows)
+    restricted = restrict_kernel_map(full_map, out_rows, in_rows)
+    full = sparse_conv(features, weight, full_map)[out_rows]
+    part = sparse_conv(features[in_rows], weight, restricted)
+    torch.testing.assert_close(part, full, rtol=1e-12, atol=1e-12)
+    # and the gradients of a loss on those rows
+    upstream = torch.randn(part.shape, generator=gen, dtype=torch.float64)
+    grads_full = torch.autograd.grad((full * upstream).sum(), (features, weight))
+    grads_part = torch.autograd.grad((part * upstream).sum(), (features, weight))
+    for got, expected in zip(grads_part, grads_full, strict=True):
+        torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_a_restricted_map_refuses_input_rows_that_miss_a_neighbour():
+    coords = random_coords(3, extent=7, density=0.6)
+    full_map = CoordinateManager(coords).kernel_map(1, 1, 3)
+    out_rows = torch.arange(10)
+    with pytest.raises(ValueError, match="every input neighbour"):
+        restrict_kernel_map(full_map, out_rows, out_rows)
