@@ -16,7 +16,7 @@ from schemas.jobs import JobProgress, JobSpec
 from service.api.deps import ServiceContext, guarded
 from service.api.errors import MethodNotAllowed
 from service.api.metrics import LatencyMiddleware, ServiceMetrics
-from service.api.routes import jobs, stores, system
+from service.api.routes import jobs, runs, stores, system, ui
 from service.api.validation import SpecError, spec_error_response
 from service.jobs import JobRunner, JobTable, RunJob
 from service.settings import Settings
@@ -76,7 +76,14 @@ def create_app(settings: Settings, run_job: RunJob | None = None) -> FastAPI:
     app.add_exception_handler(SpecError, spec_error_response)
     writes = guarded(settings.auth_enabled)
     reads = guarded(settings.auth_enabled and settings.read_auth)
-    routers = [(jobs.write_router, writes), (jobs.read_router, reads), (stores.router, reads), (system.router, {})]
+    routers = [
+        (jobs.write_router, writes),
+        (jobs.read_router, reads),
+        (stores.router, reads),
+        (runs.router, reads),
+        (system.router, {}),
+        (ui.router, {}),  # the page holds no data; its script calls the routes above with the token
+    ]
     for router, guard in routers:
         app.include_router(router, **guard)
     app.add_exception_handler(405, MethodNotAllowed([router for router, _ in routers]))

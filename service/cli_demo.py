@@ -27,6 +27,21 @@ def register(app: typer.Typer) -> None:
     app.command()(demo)
 
 
+class Stages:
+    """Prints each stage of the demo with the time since it began, so a person can see it is not stuck."""
+
+    def __init__(self, total: int) -> None:
+        self.total, self.done, self.start = total, 0, time.perf_counter()
+
+    def elapsed(self) -> str:
+        minutes, seconds = divmod(int(time.perf_counter() - self.start), 60)
+        return f"{minutes:02d}:{seconds:02d}"
+
+    def __call__(self, what: str) -> None:
+        self.done += 1
+        typer.echo(f"[{self.elapsed()}] stage {self.done}/{self.total}: {what}")
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -103,10 +118,11 @@ def demo(
     from service.cli import _synthesize
     from service.cli_train import evaluate_run, run_training
 
-    start = time.perf_counter()
+    stage = Stages(5)
     out = out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     archive_root = out / "archive" / KITTI_DIR
+    stage(f"the synthetic archive ({archive_root})")
     if not archive_root.is_dir():
         sequences = (
             SynthSequence(name="00", split="train", frames=train_frames),
@@ -117,6 +133,7 @@ def demo(
     archive = open_archive("kitti", archive_root)
 
     seg_checkpoint = out / "segmenter" / "unet.pt"
+    stage(f"the built-in segmenter ({seg_checkpoint})")
     if not seg_checkpoint.exists():
         typer.echo(f"training the built-in segmenter on {seg_scans} synthetic labelled scans")
         seg_checkpoint.parent.mkdir(parents=True, exist_ok=True)
@@ -134,15 +151,19 @@ def demo(
         # CPU budget: SC2-PCR on at most 4000 proposals (the KITTI config's 8000 costs ~3x more per pair)
         labeler_options={"rls": {"sc2": {"max_correspondences": 4000}}} if labeler == "caesar" else {},
         store=str(run / "store"),
+        cache=str(run / "cache"),  # F_sem and saliency per scan: every epoch's job and the student's SPD share it
         shard_size=4,
     )
     config = LoopConfig(
         epochs=epochs, i_end=i_end, student=StudentConfig(fcgf=SMALL_FCGF, seed=seed), run_name=f"demo-{labeler}"
     )
     token = secrets.token_hex(DEMO_TOKEN_BYTES)
+    stage("the labeling service (caesar serve in the background, a local Ray)")
     with background_service(out, out, run, token) as url:
-        typer.echo(f"labeling service at {url} (docs: {url}/docs; log: {out / 'service.log'})")
-        records = run_training(spec, run, config, "cpu", url, token, None, "local")
+        typer.echo(f"labeling service at {url} (dashboard: {url}/ui, docs: {url}/docs; log: {out / 'service.log'})")
+        stage(f"{epochs} epochs of the loop: label over HTTP, train the student, update the teacher")
+        records = run_training(spec, run, config, "cpu", url, token, None, "local", elapsed=stage.elapsed)
+    stage("the test-split evaluation (student, random init, FPFH) and the plots")
     baselines = {"random init": str(run / "teachers" / "teacher-e000.pt"), "FPFH": "fpfh"}
     evaluate_run(spec, run, records, eval_pairs_per_bin, max_iterations, "cpu", seed, baselines=baselines)
     typer.echo(
@@ -151,4 +172,4 @@ def demo(
         f"avg(gt_inlier_ratio) FROM pairs GROUP BY ALL ORDER BY ALL'))\"\n"
         f"  caesar store stats {spec.store} --epoch {epochs - 1}"
     )
-    typer.echo(f"demo finished in {(time.perf_counter() - start) / 60:.1f} min")
+    typer.echo(f"[{stage.elapsed()}] demo finished")

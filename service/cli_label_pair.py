@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from service.cli_common import open_archive_option, parse_options
+
+if TYPE_CHECKING:
+    from schemas.labels import PairLabels
 
 
 def register(app: typer.Typer) -> None:
@@ -40,6 +44,7 @@ def label_pair(
 
     from pipeline.geometry import transform_points
     from pipeline.labeler.base import LabelerOptionsError, make_labeler
+    from pipeline.labeler.confidence import confidence_line
     from pipeline.labeler.dcrm import average_rank_gt, dcrm
     from pipeline.labeler.runner import PairLabelingRunner, build_teacher
     from pipeline.metrics import pose_errors
@@ -73,9 +78,8 @@ def label_pair(
     typer.echo(f"{'total':<10}{sum(s for _, s in labels.timings):9.3f}")
     if labels.status != "ok":
         raise typer.Exit(1)
-    typer.echo(f"labels {labels.num_labels} (of {labels.n_proposals} proposals), SPD targets "
-               f"{len(labels.spd_source_index)}, AR {labels.ar_before:.3f} -> {labels.ar_after:.3f} "
-               f"after {labels.satr_iterations} SATR iterations, pose score {labels.pose_score:.3f}")  # fmt: skip
+    typer.echo(quality_line(labels, labeler))
+    typer.echo(confidence_line(labels))
     if pair.T_target_source is None:
         typer.echo("no ground truth for this pair: tIR and AR_gt need poses")
         return
@@ -98,3 +102,17 @@ def label_pair(
                 teacher_dcrm.forward, clouds[0].positions, clouds[1].positions, pair.T_target_source
             )
             typer.echo(f"AR_gt of the teacher's candidates {ar_gt:.3f}")
+
+
+def quality_line(labels: PairLabels, labeler: str) -> str:
+    """The labels' counts, AR and pose score; a value the labeler does not produce (NaN) is said to not apply."""
+    ar = (
+        f"AR {labels.ar_before:.3f} -> {labels.ar_after:.3f} after {labels.satr_iterations} SATR iterations"
+        if math.isfinite(labels.ar_before)
+        else f"AR does not apply (the {labeler} labeler ranks no DCRM candidates)"
+    )
+    score = f"{labels.pose_score:.3f}" if math.isfinite(labels.pose_score) else "does not apply (no pose estimated)"
+    return (
+        f"labels {labels.num_labels} (of {labels.n_proposals} proposals), SPD targets "
+        f"{len(labels.spd_source_index)}, {ar}, pose score {score}"
+    )

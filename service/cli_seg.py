@@ -18,7 +18,11 @@ if TYPE_CHECKING:
     from schemas.scan import Scan
 
 seg_app = typer.Typer(
-    name="seg", no_args_is_help=True, add_completion=False, help="the frozen segmentation model F_sem: train, evaluate"
+    name="seg",
+    no_args_is_help=True,
+    add_completion=False,
+    rich_markup_mode=None,
+    help="the frozen segmentation model F_sem: train, evaluate",
 )
 
 DatasetOpt = Annotated[str, typer.Option(help="archive layout: kitti, nuscenes or folder (labelled scans)")]

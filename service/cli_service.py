@@ -26,7 +26,7 @@ TokenOpt = Annotated[
     str | None, typer.Option(envvar="CAESAR_TOKEN", help="bearer token of the service (env CAESAR_TOKEN)")
 ]
 
-store_app = typer.Typer(no_args_is_help=True, help="label stores: statistics")
+store_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="label stores: statistics")
 
 
 def register(app: typer.Typer) -> None:
@@ -129,9 +129,9 @@ def store_stats(
     as_json: Annotated[bool, typer.Option("--json", help="print the statistics as JSON")] = False,
     failed_limit: Annotated[int, typer.Option(min=0, help="failed pairs to list")] = 20,
 ) -> None:
-    """Counts by status and distance bin, quantiles of inlier ratio and AR, failed pairs of one epoch."""
+    """Counts by status and distance bin, quantiles of inlier ratio, AR and label confidence, failed pairs."""
     from pipeline import objstore
-    from service.stores import StoreNotFound, epoch_stats
+    from service.stores import LOW_CONFIDENCE, StoreNotFound, epoch_stats
 
     if not objstore.is_remote(store) and not Path(store).is_dir():
         raise typer.BadParameter(f"{store}: no such folder", param_hint="STORE")
@@ -142,13 +142,23 @@ def store_stats(
     if as_json:
         typer.echo(stats.model_dump_json(indent=1))
         return
-    typer.echo(f"store {store}, epoch {epoch}, teacher {', '.join(stats.teacher_versions)}: {stats.pairs} pairs")
+    typer.echo(
+        f"store {store}, epoch {epoch}, teacher {', '.join(stats.teacher_versions)}: {stats.pairs} pairs, "
+        f"{stats.bytes / 1e6:.2f} MB on disk"
+    )
     typer.echo("status: " + ", ".join(f"{k} {v}" for k, v in sorted(stats.by_status.items())))
-    typer.echo(f"{'distance (m)':<14}{'pairs':>7}{'ok':>7}{'failed':>8}{'median inlier':>15}")
+    typer.echo(
+        f"{'distance (m)':<14}{'pairs':>7}{'ok':>7}{'failed':>8}{'median inlier':>15}{'median conf':>13}"
+        f"{f'conf < {LOW_CONFIDENCE}':>12}"
+    )
     for row in stats.by_distance:
         median = "-" if row.gt_inlier_ratio_median is None else f"{row.gt_inlier_ratio_median:.3f}"
+        confidence = "-" if row.confidence_median is None else f"{row.confidence_median:.3f}"
         failed = row.total - row.by_status.get("ok", 0)
-        typer.echo(f"{row.bin:<14}{row.total:>7}{row.by_status.get('ok', 0):>7}{failed:>8}{median:>15}")
+        typer.echo(
+            f"{row.bin:<14}{row.total:>7}{row.by_status.get('ok', 0):>7}{failed:>8}{median:>15}{confidence:>13}"
+            f"{row.low_confidence:>12}"
+        )
     levels = " ".join(f"q{round(q * 100):02d}" for q in stats.quantile_levels)
     typer.echo(f"{'quantiles':<16}{levels}")
     for column, values in stats.quantiles.items():

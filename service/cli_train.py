@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -32,6 +34,9 @@ def train(
     ] = None,
     segmenter: Annotated[str, typer.Option(help="F_sem: unet, oracle, precomputed or a plugin")] = "unet",
     segmenter_checkpoint: Annotated[Path | None, typer.Option(help="F_sem checkpoint (unet: caesar seg train)")] = None,
+    cache_root: Annotated[
+        Path | None, typer.Option(help="scan cache of F_sem and saliency, shared by labeling and SPD (OUT/cache)")
+    ] = None,
     small: Annotated[bool, typer.Option(help="the narrow FCGF (16/32/64/96) for CPU runs")] = True,
     shard_size: Annotated[int, typer.Option(min=1, help="pairs per labeling shard")] = 4,
     workers: Annotated[int | None, typer.Option(min=1, help="labeler actors (default: one per CPU)")] = None,
@@ -42,6 +47,9 @@ def train(
     eval_pairs_per_bin: Annotated[int, typer.Option(min=1, help="test pairs per bin for the final evaluation")] = 5,
     max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations of the final evaluation")] = 1_000_000,
     device: Annotated[str, typer.Option(help="torch device of the trainer and the labelers")] = "cpu",
+    min_confidence: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="the trainer skips pairs whose label confidence is below this")
+    ] = 0.0,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train a student FCGF without poses: teacher labels -> store -> student -> EMA teacher, epoch by epoch."""
@@ -56,7 +64,7 @@ def train(
         config = LoopConfig(
             epochs=epochs,
             i_end=i_end,
-            student=StudentConfig(fcgf=SMALL_FCGF if small else FCGFConfig(), seed=seed),
+            student=StudentConfig(fcgf=SMALL_FCGF if small else FCGFConfig(), seed=seed, min_confidence=min_confidence),
             run_name=f"{out.name}-{labeler}",
         )
         spec = JobSpec(
@@ -70,6 +78,7 @@ def train(
             labeler=labeler,
             labeler_options=parse_options(labeler_option, "--labeler-option"),
             store=str((out / "store").resolve()),
+            cache=str((cache_root or out / "cache").resolve()),
             shard_size=shard_size,
             device=device,
         )
@@ -88,8 +97,10 @@ def run_training(
     token: str | None,
     workers: int | None,
     ray_address: str,
+    elapsed: Callable[[], str] | None = None,
 ) -> list[EpochRecord]:
-    """The loop with labeling in-process (local Ray / a cluster) or through a running service."""
+    """The loop with labeling in-process (local Ray / a cluster) or through a running service; ``elapsed``
+    prefixes each epoch's line (the demo's clock)."""
     from pipeline.labeler.base import LabelerOptionsError, labeler_config
     from pipeline.segmentation.base import SegmenterError, make_segmenter
     from pipeline.student.loop import UnsupervisedLoop
@@ -115,19 +126,41 @@ def run_training(
 
         connect(ray_address)
         label_epoch = in_process_labeling(spec, num_workers=workers)
-    loop = UnsupervisedLoop(archive, out, config, label_epoch, semantics, device)
+    cache = None
+    if semantics is not None and spec.cache is not None:
+        from workers.actors import job_cache
+
+        cache = job_cache(spec, semantics, config.student.fcgf.voxel_size)  # the entries the labeling jobs write
+    loop = UnsupervisedLoop(archive, out, config, label_epoch, semantics, device, cache=cache)
     if loop.next_epoch:
         typer.echo(f"resuming {out} at epoch {loop.next_epoch}")
 
     def show(r: EpochRecord) -> None:
+        ar = f"AR {r.ar_before:.2f} -> {r.ar_after:.2f}" if math.isfinite(r.ar_before) else "AR n/a (no DCRM)"
+        spd = f"L_SPD {r.loss_spd:.3f}" if math.isfinite(r.loss_spd) else "L_SPD n/a (no SPD in this stage)"
         typer.echo(
-            f"epoch {r.epoch}: I_max {r.i_max}, {r.pairs_ok}/{r.pairs} pairs labeled, tIR {100 * r.tir:.1f} %, "
-            f"AR {r.ar_before:.2f} -> {r.ar_after:.2f}, L_reg {r.loss_reg:.3f}, L_SPD {r.loss_spd:.3f}, "
+            (f"[{elapsed()}] " if elapsed else "")
+            + f"epoch {r.epoch}: I_max {r.i_max}, {r.pairs_ok}/{r.pairs} pairs labeled, tIR {100 * r.tir:.1f} %, "
+            f"{ar}, L_reg {r.loss_reg:.3f}, {spd}, "
             f"val rho1/rho5 {r.val_rho1:.3f}/{r.val_rho5:.3f}, labeling {r.label_seconds:.0f} s, "
             f"training {r.train_seconds:.0f} s, teacher {r.teacher_update}"
+            + (
+                f", {r.below_confidence} pairs below confidence {config.student.min_confidence} skipped"
+                if config.student.min_confidence > 0
+                else ""
+            )
         )
 
     return loop.run(on_epoch=show)
+
+
+def dcrm_candidates(spec: JobSpec) -> int:
+    """K of the labeler's DCRM (the largest rank AR can take); the default config's for labelers without one."""
+    from pipeline.labeler.base import labeler_config
+    from pipeline.labeler.dcrm import DcrmConfig
+
+    dcrm = getattr(labeler_config(spec.labeler, spec.labeler_options), "dcrm", DcrmConfig())
+    return int(dcrm.k_candidates)
 
 
 def evaluate_run(
@@ -165,7 +198,7 @@ def evaluate_run(
         summaries[name] = report.summary
         typer.echo(format_recall_table(report.summary, f"\n{name} ({features}) + RANSAC on the test split"))
     plot_recall_bars(summaries, out / "rr_per_bin.png")
-    plot_average_rank(records, out / "average_rank.png")
+    plot_average_rank(records, out / "average_rank.png", dcrm_candidates(spec))
     plot_inlier_ratio(records, out / "label_inlier_ratio.png")
     typer.echo(f"\nrun folder: {out}\n  store: {spec.store}\n  checkpoints: {out / 'checkpoints'}")
     typer.echo(f"  plots: {out}/rr_per_bin.png, average_rank.png, label_inlier_ratio.png\n  epochs: {out}/epochs.csv")

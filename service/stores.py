@@ -19,7 +19,8 @@ from pydantic import BaseModel, ConfigDict, Field
 DISTANCE_BINS: tuple[tuple[float, float], ...] = ((5, 10), (10, 20), (20, 30), (30, 40), (40, 50))
 OUT_OF_RANGE = "out_of_range"
 QUANTILES: tuple[float, ...] = (0.05, 0.25, 0.5, 0.75, 0.95)
-QUANTILE_COLUMNS = ("gt_inlier_ratio", "ar_before", "ar_after")
+QUANTILE_COLUMNS = ("gt_inlier_ratio", "ar_before", "ar_after", "n_labels", "confidence")  # over ok pairs
+LOW_CONFIDENCE = 0.5  # ok pairs below this label confidence are counted per distance bin
 _LIST_DEPTH = 3  # how deep under a store root GET /stores looks for stores
 
 
@@ -116,6 +117,8 @@ class BinCounts(BaseModel):
     total: int
     by_status: dict[str, int]
     gt_inlier_ratio_median: float | None = None
+    confidence_median: float | None = None  # over ok pairs; None for version-1 files (no confidence)
+    low_confidence: int = 0  # ok pairs with confidence < LOW_CONFIDENCE
 
 
 class FailedPair(BaseModel):
@@ -143,6 +146,7 @@ class EpochStats(BaseModel):
     failed_total: int
     failed_pairs: list[FailedPair]  # the first ``failed_limit`` by pair id
     failed_limit: int
+    bytes: int  # the epoch's Parquet files on disk (its manifest's sum)
 
 
 def _bin_case() -> str:
@@ -201,11 +205,14 @@ def _compute(store: Any, name: str, epoch: int, failed_limit: int) -> EpochStats
         rows = db.execute(
             f"SELECT {_bin_case()} AS bin, status, count(*) FROM pairs {where} GROUP BY ALL", [epoch]
         ).fetchall()
-        medians = dict(
-            db.execute(
-                f"SELECT {_bin_case()} AS bin, median(gt_inlier_ratio) FROM pairs {where} GROUP BY ALL", [epoch]
+        per_bin = {
+            b: rest
+            for b, *rest in db.execute(
+                f"SELECT {_bin_case()} AS bin, median(gt_inlier_ratio), median(confidence) FILTER (status = 'ok'), "
+                f"count(*) FILTER (status = 'ok' AND confidence < {LOW_CONFIDENCE}) FROM pairs {where} GROUP BY ALL",
+                [epoch],
             ).fetchall()
-        )
+        }
         levels = "[" + ", ".join(str(q) for q in QUANTILES) + "]"
         quantile_sql = ", ".join(f"quantile_cont({c}, {levels})" for c in QUANTILE_COLUMNS)
         values = db.execute(f"SELECT {quantile_sql} FROM pairs {where} AND status = 'ok'", [epoch]).fetchone()
@@ -237,7 +244,9 @@ def _compute(store: Any, name: str, epoch: int, failed_limit: int) -> EpochStats
                 bin=b,
                 total=sum(by_bin[b].values()),
                 by_status=by_bin[b],
-                gt_inlier_ratio_median=None if medians.get(b) is None else float(medians[b]),
+                gt_inlier_ratio_median=_number(per_bin.get(b, [None])[0]),
+                confidence_median=_number(per_bin.get(b, [None, None])[1]),
+                low_confidence=int(per_bin.get(b, [None, None, 0])[2] or 0),
             )
             for b in bins
         ],
@@ -248,4 +257,9 @@ def _compute(store: Any, name: str, epoch: int, failed_limit: int) -> EpochStats
             for p, s, a, b, st, e in failed
         ],
         failed_limit=failed_limit,
+        bytes=int(store.epoch(epoch).manifest.bytes),
     )
+
+
+def _number(value: Any) -> float | None:
+    return None if value is None else float(value)

@@ -44,13 +44,19 @@ def plot_recall_bars(summaries: Mapping[str, RecallSummary], path: str | Path, t
     plt.close(fig)
 
 
-def plot_average_rank(records: Sequence[EpochRecord], path: str | Path) -> None:
-    """The paper's "Average Rank During Training": AR of the teacher's labels before and after SATR."""
+def plot_average_rank(records: Sequence[EpochRecord], path: str | Path, k: int) -> None:
+    """The paper's "Average Rank During Training": AR of the teacher's labels before and after SATR.
+
+    The axis spans the ranks 1 (every label its nearest neighbour) to ``k`` (DCRM's K candidates), with chance,
+    (K + 1) / 2, marked: scaled to the data, 2.983-2.995 would look like a trend.
+    """
     plt = _pyplot()
     epochs = [r.epoch for r in records]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(epochs, [r.ar_before for r in records], "o-", label="AR before SATR")
     ax.plot(epochs, [r.ar_after for r in records], "s-", label="AR after SATR")
+    ax.axhline((k + 1) / 2, color="grey", linestyle="--", linewidth=1, label=f"chance, (K + 1) / 2 = {(k + 1) / 2:g}")
+    ax.set_ylim(1, k)
     ax.set_xticks(epochs)
     ax.set_xlabel("epoch")
     ax.set_ylabel("average rank (1 = nearest neighbour)")

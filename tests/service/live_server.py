@@ -1,13 +1,23 @@
-"""A real uvicorn server in a thread, on a free loopback port (the service tests' HTTP server)."""
+"""Real HTTP servers for the service tests: the app on uvicorn in a thread, or ``caesar serve`` as a process."""
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def free_socket() -> socket.socket:
@@ -36,3 +46,42 @@ def serving(app: Any) -> Iterator[str]:
         server.should_exit = True
         thread.join(60)
         sock.close()
+
+
+def start_service(env: dict[str, str], port: int, log: Path) -> subprocess.Popen[bytes]:
+    """``caesar serve`` in its own process group (so SIGKILL takes its local Ray along)."""
+    code = "import sys; from service.cli import app; sys.argv = ['caesar', *sys.argv[1:]]; app()"
+    with log.open("ab") as out:
+        return subprocess.Popen(
+            [sys.executable, "-c", code, "serve", "--port", str(port), "--log-level", "warning"],
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+
+
+def wait_healthy(url: str, proc: subprocess.Popen[bytes], log: Path, timeout_s: float = 90.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the service exited ({proc.returncode}): {log.read_text()[-3000:]}"
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    pytest.fail(f"the service did not come up: {log.read_text()[-3000:]}")
+
+
+def stop_group(proc: subprocess.Popen[bytes], sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)

@@ -462,3 +462,38 @@ def test_metrics_expose_jobs_pairs_and_latency(client: TestClient) -> None:
     assert "caesar_jobs_submitted_total 1.0" in text
     assert "caesar_pairs_labeled_total 10.0" in text and "caesar_pairs_failed_total 1.0" in text
     assert 'caesar_http_request_duration_seconds_count{method="GET",route="/jobs/{job_id}",status="200"}' in text
+
+
+# -- training runs and the dashboard's files ---------------------------------------------------------------------
+def test_runs_list_the_training_folders_with_their_epochs_and_plots(client: TestClient, roots: dict[str, Path]) -> None:
+    from tests.service.training_runs import write_training_run
+
+    write_training_run(roots["stores"] / "runs" / "demo")
+    (roots["stores"] / "half").mkdir()
+    (roots["stores"] / "half" / "loop.json").write_text('{"records": [')  # being written: left out
+    write_training_run(roots["outside"] / "elsewhere")  # reachable only through the escaping symlink
+    runs = client.get("/runs").json()["runs"]
+    assert [(r["name"], r["epochs"]) for r in runs] == [("runs/demo", 3)]
+    epochs = client.get("/runs/runs/demo/epochs").json()
+    assert [r["epoch"] for r in epochs["records"]] == [0, 1, 2]
+    assert epochs["records"][0]["loss_spd"] is None and epochs["records"][1]["loss_spd"] == 0.4  # NaN is null
+    assert epochs["plots"] == ["average_rank.png", "label_inlier_ratio.png"]
+    png = client.get("/runs/runs/demo/plots/average_rank.png")
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png" and png.content[:4] == b"\x89PNG"
+    assert client.get("/runs/runs/demo/plots/rr_per_bin.png").status_code == 404  # written after the evaluation
+    assert client.get("/runs/runs/demo/plots/passwd").status_code == 422
+    assert client.get("/runs/half/epochs").status_code == 404
+    assert client.get("/runs/escape/elsewhere/epochs").status_code == 404
+    assert TestClient(client.app).get("/runs").status_code == 401
+
+
+def test_the_dashboard_is_served_with_a_strict_content_security_policy(client: TestClient) -> None:
+    bare = TestClient(client.app)  # the page holds no data: no token needed to load it
+    page = bare.get("/ui")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "script-src 'self'" in page.headers["content-security-policy"] and "/ui/app.js" in page.text
+    assert bare.get("/ui/app.js").headers["content-type"].startswith("text/javascript")
+    assert bare.get("/ui/style.css").headers["content-type"].startswith("text/css")
+    assert bare.get("/ui/settings.py").status_code == 404
+    assert bare.get("/", follow_redirects=False).headers["location"] == "/ui"
+    assert "/ui" not in client.get("/openapi.json").json()["paths"]

@@ -95,6 +95,7 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     assert result.output.count("mRR") == 3  # the student, the random init and FPFH
+    assert "stage 5/5" in result.output and "L_SPD n/a" in result.output and "nan" not in result.output
     run = tmp_path / "run"
     for name in ("rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png", "epochs.csv", "report_student.json"):
         assert (run / name).is_file(), name
@@ -103,6 +104,10 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
     from workers.store import open_store
 
     assert open_store(str(run / "store")).epochs() == [0]
+    from pipeline.scan_cache import cache_stats
+
+    [cache_key] = cache_stats(run / "cache")  # the labeling job filled the scan cache the student shares
+    assert cache_key.entries >= 2 and cache_key.segmenter == "unet"
 
 
 def test_label_pair_prints_the_stage_table_and_the_label_quality(synthetic_archive):
@@ -113,6 +118,41 @@ def test_label_pair_prints_the_stage_table_and_the_label_quality(synthetic_archi
     assert result.exit_code == 0, result.output
     for expected in ("dcrm", "satr", "rls", "tIR", "AR_gt", "RRE"):
         assert expected in result.output, expected
+
+
+def test_label_pair_says_what_does_not_apply_to_a_labeler():
+    import numpy as np
+
+    from schemas.labels import PairLabels
+    from service.cli_label_pair import quality_line
+
+    pairs = np.arange(3, dtype=np.int32)
+    nn = PairLabels(status="ok", source_index=pairs, target_index=pairs, weights=np.ones(3, np.float32))
+    line = quality_line(nn, "nn")
+    assert "AR does not apply" in line and "pose score does not apply" in line and "nan" not in line
+    caesar = PairLabels(
+        status="ok", source_index=pairs, target_index=pairs, weights=np.ones(3, np.float32), T_target_source=np.eye(4),
+        pose_score=0.5, ar_before=2.9, ar_after=2.4, satr_iterations=3,
+    )  # fmt: skip
+    assert "AR 2.900 -> 2.400 after 3 SATR iterations" in quality_line(caesar, "caesar")
+
+
+def every_command(group, path=()):
+    """(command path, click command) of every command and group of the CLI."""
+    for name, command in group.commands.items():
+        yield (*path, name), command
+        if hasattr(command, "commands"):
+            yield from every_command(command, (*path, name))
+
+
+def test_help_texts_print_literally():
+    import typer
+
+    synth = invoke("synth", "--help").output
+    assert synth.count("00:train:300") == 2 and "seed of the synthetic world" in synth
+    for path, _ in every_command(typer.main.get_command(app)):
+        output = invoke(*path, "--help").output
+        assert not [c for c in output if ord(c) >= 0x2190], (path, output)  # no emoji, arrows or symbols
 
 
 def test_label_pair_refuses_a_bad_scan_id_and_option(synthetic_archive):

@@ -11,8 +11,6 @@ import asyncio
 import os
 import signal
 import statistics
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -25,7 +23,7 @@ import pytest
 pytest.importorskip("workers.driver", reason="the Ray driver (workers/driver.py) is not there yet")
 pytest.importorskip("workers.cluster", reason="workers/cluster.py is not there yet")
 
-from tests.service.live_server import free_socket, serving
+from tests.service.live_server import free_socket, serving, start_service, stop_group, wait_healthy
 
 TOKEN = "e2e-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -186,45 +184,6 @@ def test_200_concurrent_reads_while_a_job_runs_then_cancel(
 
 
 # -- the service dies mid-job -----------------------------------------------------------------------------------
-def start_service(env: dict[str, str], port: int, log: Path) -> subprocess.Popen[bytes]:
-    """``caesar serve`` in its own process group (so SIGKILL takes its local Ray along)."""
-    code = "import sys; from service.cli import app; sys.argv = ['caesar', *sys.argv[1:]]; app()"
-    with log.open("ab") as out:
-        return subprocess.Popen(
-            [sys.executable, "-c", code, "serve", "--port", str(port), "--log-level", "warning"],
-            cwd=ROOT,
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-
-
-def wait_healthy(url: str, proc: subprocess.Popen[bytes], log: Path, timeout_s: float = 90.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, f"the service exited ({proc.returncode}): {log.read_text()[-3000:]}"
-        try:
-            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    pytest.fail(f"the service did not come up: {log.read_text()[-3000:]}")
-
-
-def stop_group(proc: subprocess.Popen[bytes], sig: int) -> None:
-    try:
-        os.killpg(proc.pid, sig)
-    except ProcessLookupError:
-        return
-    try:
-        proc.wait(60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-
-
 def test_a_killed_service_resumes_the_job_on_restart(synthetic_archive: Path, tmp_path: Path) -> None:
     stores = tmp_path / "stores"
     stores.mkdir()

@@ -1,1 +1,1 @@
-"""One router per resource: jobs, stores, system (health and metrics)."""
+"""One router per resource: jobs, stores, runs (training runs), system (health and metrics), ui (the dashboard)."""
