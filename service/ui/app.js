@@ -375,7 +375,8 @@ async function runPage(name) {
         { name: "before SATR", values: records.map((r) => r.ar_before), color: "#d9822b" },
         { name: "after SATR", values: records.map((r) => r.ar_after), color: "#3c9a4f" },
       ],
-      { min: 1, xlabel: "epoch" }
+      // the ranks run from 1 to K (DCRM's candidates, 5 by default): scaled to the data, noise looks like a trend
+      { min: 1, max: 5, reference: { value: 3, label: "chance, (K + 1) / 2 for the default K = 5" }, xlabel: "epoch" }
     ),
   ];
   if (run.plots.length) {
