@@ -23,10 +23,9 @@ from pipeline.sparse import (
     SparseConvTranspose3d,
     SparseTensor,
     cat,
-    neighbour_rows,
     relu,
-    restrict_kernel_map,
     sparse_conv,
+    two_conv_maps,
     voxelize,
 )
 
@@ -90,13 +89,10 @@ class BasicBlockBN(nn.Module):
         it sees, so in training mode the result equals ``forward``'s rows when ``rows`` is every voxel; in eval
         mode it equals them for any rows.
         """
-        kernel_map = manager.kernel_map(1, 1, self.conv1.kernel_size)
-        rows_mid = neighbour_rows(kernel_map, rows)  # conv2's inputs (rows themselves included)
-        rows_in = neighbour_rows(kernel_map, rows_mid)  # conv1's inputs
+        rows_in, first, second = two_conv_maps(manager.kernel_map(1, 1, self.conv1.kernel_size), rows)
         x = features(rows_in)
-        hidden = sparse_conv(x, self.conv1.weight, restrict_kernel_map(kernel_map, rows_mid, rows_in))
-        hidden = torch.relu(self.norm1.norm(hidden))
-        out = self.norm2.norm(sparse_conv(hidden, self.conv2.weight, restrict_kernel_map(kernel_map, rows, rows_mid)))
+        hidden = torch.relu(self.norm1.norm(sparse_conv(x, self.conv1.weight, first)))
+        out = self.norm2.norm(sparse_conv(hidden, self.conv2.weight, second))
         return torch.relu(out + x[torch.searchsorted(rows_in, rows)])
 
 

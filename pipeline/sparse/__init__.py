@@ -7,6 +7,7 @@ from pipeline.sparse.kernel_map import (
     kernel_offsets,
     neighbour_rows,
     restrict_kernel_map,
+    two_conv_maps,
 )
 from pipeline.sparse.nn import (
     SparseBatchNorm,
@@ -35,6 +36,7 @@ __all__ = [
     "relu",
     "restrict_kernel_map",
     "sparse_conv",
+    "two_conv_maps",
     "voxelize",
     "voxelize_batch",
 ]

@@ -171,3 +171,14 @@ def neighbour_rows(kernel_map: KernelMap, out_rows: torch.Tensor) -> torch.Tenso
     """(S,) int64 ascending: every input row that some output row of ``out_rows`` reads."""
     table = kernel_map.neighbour_table[out_rows]
     return torch.unique(table[table < kernel_map.num_in])
+
+
+def two_conv_maps(kernel_map: KernelMap, rows: torch.Tensor) -> tuple[torch.Tensor, KernelMap, KernelMap]:
+    """What two stacked submanifold convs over ``kernel_map`` need for their outputs at ``rows`` only.
+
+    Returns (rows_in, first, second): the first conv maps features at ``rows_in`` (S,) to the rows the second
+    reads, and the second maps those to ``rows`` (R,) (``restrict_kernel_map``).
+    """
+    rows_mid = neighbour_rows(kernel_map, rows)
+    rows_in = neighbour_rows(kernel_map, rows_mid)
+    return rows_in, restrict_kernel_map(kernel_map, rows_mid, rows_in), restrict_kernel_map(kernel_map, rows, rows_mid)

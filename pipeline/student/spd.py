@@ -7,6 +7,7 @@ geometric context. Loss: c_i-weighted SmoothL1 against F_sem, per cloud (the cal
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -14,7 +15,15 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from pipeline.sparse import SparseBatchNorm, SparseConv3d, SparseTensor, relu
+from pipeline.sparse import (
+    CoordinateManager,
+    SparseBatchNorm,
+    SparseConv3d,
+    SparseTensor,
+    relu,
+    sparse_conv,
+    two_conv_maps,
+)
 
 
 class SpdConfig(BaseModel):
@@ -54,6 +63,22 @@ class SpdDecoder(nn.Module):
         hidden = relu(self.norm2(self.conv2(hidden)))
         return self.head(hidden.features)
 
+    def forward_rows(
+        self, context: Callable[[torch.Tensor], torch.Tensor], manager: CoordinateManager, rows: torch.Tensor
+    ) -> torch.Tensor:
+        """(R, d_sem) predictions at the stride-1 voxels ``rows`` (R,) only.
+
+        ``context(input_rows)`` gives the decoder's input (S, d_geo) at the rows it is asked for; the two convs run
+        only where ``rows`` need them. BatchNorm takes its statistics from the rows it sees, so in training mode
+        this equals ``forward``'s rows when ``rows`` is every voxel, in eval mode for any rows.
+        """
+        if self.config.variant == "l1":
+            return self.pointwise(context(rows))
+        rows_in, first, second = two_conv_maps(manager.kernel_map(1, 1, self.conv1.kernel_size), rows)
+        hidden = torch.relu(self.norm1.norm(sparse_conv(context(rows_in), self.conv1.weight, first)))
+        hidden = torch.relu(self.norm2.norm(sparse_conv(hidden, self.conv2.weight, second)))
+        return self.head(hidden)
+
 
 def masked_context(
     features: torch.Tensor, target_rows: torch.Tensor, config: SpdConfig, generator: torch.Generator
@@ -91,11 +116,16 @@ def spd_loss(
     if len(target_rows) == 0:
         return 0.0 * student.features.sum()
     if config.variant == "l1":
-        prediction = decoder(student)[target_rows]
+        prediction = decoder.pointwise(student.features[target_rows])
         per_point = (prediction - target_embeddings).abs().mean(dim=1)
     else:
-        context = student.replace_features(masked_context(student.features, target_rows, config, generator))
-        prediction = decoder(context)[target_rows]
+
+        def context(rows: torch.Tensor) -> torch.Tensor:  # the masked context at the decoder's input rows
+            targets_there = torch.nonzero(torch.isin(rows, target_rows)).flatten()
+            return masked_context(student.features[rows], targets_there, config, generator)
+
+        # f_theta only where the targets' predictions need it: their two-conv neighbourhood
+        prediction = decoder.forward_rows(context, student.manager, target_rows)
         per_point = F.smooth_l1_loss(prediction, target_embeddings, beta=config.smooth_l1_beta, reduction="none")
         per_point = per_point.mean(dim=1)
     return (weights * per_point).sum() / weights.sum().clamp_min(1e-8)

@@ -113,3 +113,20 @@ def test_ema_follows_parameters_and_copies_buffers() -> None:
         ema_update(teacher, student, 1.5)
     copy_into(teacher, student)
     assert all(torch.equal(v, student_state[k]) for k, v in teacher.state_dict().items())
+
+
+@pytest.mark.parametrize("train_mode", [False, True])
+def test_the_decoder_on_the_target_rows_equals_the_decoder_everywhere_there(train_mode: bool) -> None:
+    x = cloud()
+    decoder = SpdDecoder(8, 4, SpdConfig()).double()
+    with torch.no_grad():  # non-trivial running statistics for the eval-mode case
+        for norm in (decoder.norm1.norm, decoder.norm2.norm):
+            norm.running_mean.uniform_(-0.5, 0.5)
+            norm.running_var.uniform_(0.5, 2.0)
+    decoder.train(train_mode)
+    features = x.features.double()
+    # BatchNorm takes batch statistics in training mode, so there the rows must be every voxel
+    rows = torch.arange(len(features)) if train_mode else torch.tensor([40, 3, 17, 29])
+    everywhere = decoder(x.replace_features(features))[rows]
+    restricted = decoder.forward_rows(lambda index: features[index], x.manager, rows)
+    torch.testing.assert_close(restricted, everywhere, rtol=1e-10, atol=1e-10)
