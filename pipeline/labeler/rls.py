@@ -17,8 +17,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
 
 from pipeline.labeler.sc2pcr import DegenerateCorrespondences, Sc2PcrConfig, consensus, generate_hypotheses, refine
 
@@ -47,6 +49,7 @@ class RlsResult:
     T_target_source: torch.Tensor  # (4, 4) float64 T_k* (refined when config.refine)
     pose_score: float  # the selection score of k*: IC * mean c (weighted_ic) or IC
     n_consensus: int  # IC(T_k*): proposals within the inlier threshold under the unrefined T_k*
+    margin: float  # 1 - IC of the best hypothesis distinct from T_k* / IC(T_k*) (1 when none is distinct)
     src_rows: torch.Tensor  # (M,) int64 source voxel rows of the labels, highest weight first
     tgt_rows: torch.Tensor  # (M,) int64 target voxel rows
     weights: torch.Tensor  # (M,) float32 in [0, 1], label confidences (descending)
@@ -90,6 +93,7 @@ def reliable_label_selection(
         selection = ic
     best = int(torch.argmax(selection))
     T = hypotheses.T_target_source[best]
+    margin = hypothesis_margin(hypotheses.T_target_source, ic, best)
     if config.refine:
         T = refine(T, src, tgt, sc2.refine_threshold_m, sc2.refine_iterations)
     # 3. NN of random source voxels under T_k*, within range, scored and cut to the top M
@@ -114,12 +118,35 @@ def reliable_label_selection(
         T_target_source=T,
         pose_score=float(selection[best]),
         n_consensus=int(ic[best]),
+        margin=margin,
         src_rows=src_rows[order],
         tgt_rows=tgt_rows[order],
         weights=weights[order],
         n_hypotheses=len(hypotheses),
         n_candidates=len(src_rows),
     )
+
+
+def hypothesis_margin(
+    T_target_source: torch.Tensor, counts: torch.Tensor, best: int, min_angle_deg: float = 5.0, min_shift_m: float = 1.0
+) -> float:
+    """1 - counts of the best hypothesis distinct from ``best`` / counts[best], in [0, 1].
+
+    T_target_source (H, 4, 4), counts (H,): distinct means rotated more than ``min_angle_deg`` or shifted more
+    than ``min_shift_m`` from hypothesis ``best`` (neighbouring seeds give near-copies of one pose). A pose no
+    other hypothesis rivals has margin 1; two equally supported, different poses have margin 0.
+    """
+    T = T_target_source.double()
+    relative = T[best, :3, :3].T @ T[:, :3, :3]  # (H, 3, 3)
+    cos = ((relative.diagonal(dim1=1, dim2=2).sum(dim=1) - 1) / 2).clamp(-1.0, 1.0)
+    distinct = (torch.rad2deg(torch.arccos(cos)) > min_angle_deg) | (
+        torch.linalg.vector_norm(T[:, :3, 3] - T[best, :3, 3], dim=1) > min_shift_m
+    )
+    top = float(counts[best])
+    if top <= 0:
+        return 0.0
+    rival = float(counts.double()[distinct].max()) if bool(distinct.any()) else 0.0
+    return min(max(1.0 - rival / top, 0.0), 1.0)
 
 
 def nearest_under_pose(
@@ -147,12 +174,19 @@ def nearest_under_pose(
     origin = tgt_positions.double().mean(dim=0)  # float32 distances around the target centroid
     moved = (src_positions[rows].double() @ T[:3, :3].T + T[:3, 3] - origin).float()
     keys = (tgt_positions.double() - origin).float()
-    dist, nn = [], []
-    for first in range(0, len(moved), chunk):
-        best = torch.cdist(moved[first : first + chunk], keys, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1)
-        dist.append(best.values)
-        nn.append(best.indices)
-    distance, tgt_rows = torch.cat(dist), torch.cat(nn)
+    if device.type == "cpu":
+        # a k-d tree: the same nearest neighbours as the exhaustive search below, without its K x N distances
+        found = cKDTree(keys.numpy()).query(moved.numpy(), k=1, workers=-1)
+        distance = torch.from_numpy(np.asarray(found[0], dtype=np.float32))
+        tgt_rows = torch.from_numpy(np.asarray(found[1], dtype=np.int64))
+    else:
+        dist, nn = [], []
+        for first in range(0, len(moved), chunk):
+            pairwise = torch.cdist(moved[first : first + chunk], keys, compute_mode="donot_use_mm_for_euclid_dist")
+            best = pairwise.min(dim=1)
+            dist.append(best.values)
+            nn.append(best.indices)
+        distance, tgt_rows = torch.cat(dist), torch.cat(nn)
     keep = distance < max_distance_m
     return rows[keep], tgt_rows[keep], distance[keep]
 
