@@ -88,3 +88,35 @@ def test_a_job_with_an_unwritable_cache_root_fails_before_claiming_its_epoch(
     final = run_job(spec, "cache-unwritable", num_workers=1)
     assert final.state == "failed" and str(blocker / "cache") in final.error
     assert open_store(spec.store, create=True).claim(0) is None
+
+
+def test_the_cache_cli_refuses_bad_input(small_kitti: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    runner = CliRunner()
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    build = ["cache", "build", "--archive-root", str(small_kitti), "--segmenter", "oracle", "--sequences", "08"]
+    unwritable = runner.invoke(app, [*build, "--cache-root", str(blocker / "cache")])
+    assert unwritable.exit_code == 2 and "--cache-root" in unwritable.output and "a-file" in unwritable.output
+    unknown = runner.invoke(app, [*build, "--cache-root", str(tmp_path / "c"), "--segmenter", "sphereformer"])
+    assert unknown.exit_code == 2 and "unknown segmenter" in unknown.output
+    not_a_cache = runner.invoke(app, ["cache", "stats", "--cache-root", str(tmp_path)])
+    assert not_a_cache.exit_code == 2 and "not a scan cache root" in not_a_cache.output
+
+
+@pytest.mark.slow
+def test_caesar_cache_build_fills_an_archive_and_stats_reports_it(small_kitti: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    runner = CliRunner()
+    build = ["cache", "build", "--archive-root", str(small_kitti), "--segmenter", "oracle"]
+    built = runner.invoke(app, [*build, "--split", "test", "--cache-root", str(tmp_path / "c"), "--workers", "2"])
+    assert built.exit_code == 0, built.output
+    assert "0 already present, 40 computed, 0 replaced, 0 failed" in built.output
+    stats = runner.invoke(app, ["cache", "stats", "--cache-root", str(tmp_path / "c")])
+    assert stats.exit_code == 0 and "oracle" in stats.output and "1 keys, 40 entries" in stats.output
