@@ -27,6 +27,26 @@ def free_socket() -> socket.socket:
     return sock
 
 
+def free_port() -> int:
+    sock = free_socket()
+    port = int(sock.getsockname()[1])
+    sock.close()
+    return port
+
+
+def service_env(data_root: Path, store_root: Path, job_db: Path, token: str, **settings: str) -> dict[str, str]:
+    """This process's environment without CAESAR_* and RAY_ADDRESS, plus a service's settings (``num_workers=``
+    becomes CAESAR_NUM_WORKERS)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("CAESAR_", "RAY_ADDRESS"))}
+    paths = {"CAESAR_DATA_ROOTS": data_root, "CAESAR_STORE_ROOTS": store_root, "CAESAR_JOB_DB": job_db}
+    return (
+        env
+        | {name: str(path) for name, path in paths.items()}
+        | {"CAESAR_TOKEN": token, "PYTHONPATH": str(ROOT)}
+        | {f"CAESAR_{name.upper()}": value for name, value in settings.items()}
+    )
+
+
 @contextmanager
 def serving(app: Any) -> Iterator[str]:
     """``app`` served until the block ends; yields its base URL."""

@@ -21,7 +21,7 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.service.live_server import ROOT, free_socket, start_service, stop_group, wait_healthy
+from tests.service.live_server import ROOT, free_port, service_env, start_service, stop_group, wait_healthy
 from tests.service.training_runs import write_training_run
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
@@ -64,20 +64,11 @@ def service(synthetic_archive: Path, tmp_path_factory: pytest.TempPathFactory) -
     base = tmp_path_factory.mktemp("dashboard")
     (base / "stores").mkdir()
     write_training_run(base / "stores" / "runs" / "demo")
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("CAESAR_", "RAY_ADDRESS"))}
-    env |= {
-        "CAESAR_DATA_ROOTS": str(synthetic_archive),
-        "CAESAR_STORE_ROOTS": str(base / "stores"),
-        "CAESAR_JOB_DB": str(base / "jobs.duckdb"),
-        "CAESAR_TOKEN": TOKEN,
-        "CAESAR_RAY_NUM_CPUS": "2",
-        "CAESAR_NUM_WORKERS": "1",
-        "CAESAR_PROGRESS_INTERVAL_S": "0.2",
-        "PYTHONPATH": str(ROOT),
-    }
-    sock = free_socket()
-    port = sock.getsockname()[1]
-    sock.close()
+    env = service_env(
+        synthetic_archive, base / "stores", base / "jobs.duckdb", TOKEN,
+        ray_num_cpus="2", num_workers="1", progress_interval_s="0.2",
+    )  # fmt: skip
+    port = free_port()
     url, log = f"http://127.0.0.1:{port}", base / "service.log"
     proc = start_service(env, port, log)
     try:

@@ -8,7 +8,6 @@ same job table. Every server and Ray started here is stopped here.
 from __future__ import annotations
 
 import asyncio
-import os
 import signal
 import statistics
 import time
@@ -23,11 +22,10 @@ import pytest
 pytest.importorskip("workers.driver", reason="the Ray driver (workers/driver.py) is not there yet")
 pytest.importorskip("workers.cluster", reason="workers/cluster.py is not there yet")
 
-from tests.service.live_server import free_socket, serving, start_service, stop_group, wait_healthy
+from tests.service.live_server import free_port, service_env, serving, start_service, stop_group, wait_healthy
 
 TOKEN = "e2e-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-ROOT = Path(__file__).resolve().parents[2]
 JOB_TIMEOUT_S = 420.0
 
 pytestmark = pytest.mark.slow
@@ -187,20 +185,11 @@ def test_200_concurrent_reads_while_a_job_runs_then_cancel(
 def test_a_killed_service_resumes_the_job_on_restart(synthetic_archive: Path, tmp_path: Path) -> None:
     stores = tmp_path / "stores"
     stores.mkdir()
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("CAESAR_", "RAY_ADDRESS"))}
-    env |= {
-        "CAESAR_DATA_ROOTS": str(synthetic_archive),
-        "CAESAR_STORE_ROOTS": str(stores),
-        "CAESAR_JOB_DB": str(tmp_path / "jobs.duckdb"),
-        "CAESAR_TOKEN": TOKEN,
-        "CAESAR_RAY_NUM_CPUS": "1",
-        "CAESAR_NUM_WORKERS": "1",
-        "CAESAR_PROGRESS_INTERVAL_S": "0.1",
-        "PYTHONPATH": str(ROOT),
-    }
-    sock = free_socket()
-    port = sock.getsockname()[1]
-    sock.close()
+    env = service_env(
+        synthetic_archive, stores, tmp_path / "jobs.duckdb", TOKEN,
+        ray_num_cpus="1", num_workers="1", progress_interval_s="0.1",
+    )  # fmt: skip
+    port = free_port()
     url, log = f"http://127.0.0.1:{port}", tmp_path / "service.log"
     proc = start_service(env, port, log)
     try:
