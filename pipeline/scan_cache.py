@@ -11,8 +11,8 @@ hash, voxel size). One entry per scan, an uncompressed ``.npz`` under
 is measured in ``benchmarks/bench_scan_cache.py``) or ``float32`` (exact: the labels equal those without a cache).
 Entries are written whole to a temporary name and moved into place (``pipeline.objstore.write_bytes``), so two
 workers filling the same entry leave one complete copy. Every read is verified (format version, key fields,
-array names, shapes, dtypes, a blake2b digest of the arrays, and the voxel map against the scan's own
-voxelisation); an entry that fails any check is recomputed and replaced, never used. A cue returned on a miss
+array names, shapes, dtypes, a blake2b digest of the arrays, and the voxel map against the scan's points,
+``is_voxelisation``); an entry that fails any check is recomputed and replaced, never used. A cue returned on a miss
 is the stored (rounded) value, so labels never depend on whether the entry was there.
 """
 
@@ -36,6 +36,7 @@ from pipeline.labeler.dcrm import geometric_saliency
 from pipeline.labeler.inputs import VoxelCues
 from pipeline.segmentation.base import Segmenter
 from pipeline.sparse import voxelize
+from pipeline.sparse.keys import check_key_range, pack_keys
 from schemas.scan import Scan
 
 log = logging.getLogger(__name__)
@@ -154,11 +155,10 @@ class ScanCache:
         """The scan's cues at ``voxelize(scan.points, voxel_size)``; a bad entry is logged, recomputed, replaced."""
         if not scan.content_hash:
             raise ValueError(f"{scan.scan_id}: a scan without a content hash cannot be cached")
-        voxel_to_point = voxelize(scan.points, self.voxel_size).voxel_to_point.numpy()
         path = self.entry_path(scan.content_hash)
         data = _read_bytes(path) if _exists(path) else None
         if data is not None:
-            cues, problem = self._decode(data, scan, voxel_to_point)
+            cues, problem = self._decode(data, scan)
             if cues is not None:
                 self.counters.hits += 1
                 self.counters.bytes_read += len(data)
@@ -167,7 +167,7 @@ class ScanCache:
             self.counters.replaced += 1
         else:
             self.counters.misses += 1
-        cues = self._compute(scan, voxel_to_point)
+        cues = self._compute(scan, voxelize(scan.points, self.voxel_size).voxel_to_point.numpy())
         data = self._encode(cues, scan)
         self._write_key_file()
         _write_atomic(path, data)
@@ -218,7 +218,7 @@ class ScanCache:
         np.savez(buffer, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)  # type: ignore[arg-type]
         return buffer.getvalue()
 
-    def _decode(self, data: bytes, scan: Scan, voxel_to_point: np.ndarray) -> tuple[VoxelCues | None, str]:
+    def _decode(self, data: bytes, scan: Scan) -> tuple[VoxelCues | None, str]:
         """(cues, "") when the entry passes every check, else (None, what failed)."""
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as entry:
@@ -234,7 +234,7 @@ class ScanCache:
         differing = {k: meta.get(k) for k, v in expected.items() if meta.get(k) != v}
         if differing:
             return None, f"key fields {differing}, expected {expected}"
-        num_voxels = len(voxel_to_point)
+        num_voxels = len(arrays["voxel_to_point"])
         stored = np.dtype(self.precision)
         shapes = {
             "voxel_to_point": ((num_voxels,), np.dtype(np.int32)),
@@ -247,10 +247,11 @@ class ScanCache:
                 return None, f"{name} is {arrays[name].shape} {arrays[name].dtype}, expected {shape} {dtype}"
         if meta.get("digest") != _digest(arrays):
             return None, "digest mismatch (the arrays' bytes changed)"
-        if not np.array_equal(arrays["voxel_to_point"], voxel_to_point):
+        voxel_to_point = arrays["voxel_to_point"].astype(np.int64)
+        if not is_voxelisation(scan.points, self.voxel_size, voxel_to_point):
             return None, f"its voxel map is not this scan's voxelisation at {self.voxel_size} m"
         cues = VoxelCues(
-            voxel_to_point=voxel_to_point.astype(np.int64),
+            voxel_to_point=voxel_to_point,
             sem_embeddings=arrays["sem_embeddings"].astype(np.float32),
             sem_probabilities=arrays["sem_probabilities"].astype(np.float32),
             saliency=arrays["saliency"],
@@ -275,6 +276,33 @@ class ScanCache:
         }
         _write_atomic(objstore.join(self.key_dir, KEY_FILE), json.dumps(key, indent=1).encode())
         self._key_written = True
+
+
+def is_voxelisation(points: np.ndarray, voxel_size: float, voxel_to_point: np.ndarray) -> bool:
+    """Whether ``voxel_to_point`` (M,) is ``voxelize(points, voxel_size).voxel_to_point``, without a sort of all N.
+
+    voxelize orders voxels by key and represents each by its lowest point index, so the map is that one iff the
+    representatives' keys rise strictly, every point's key is among them, and no point of a voxel precedes its
+    representative: O(N log M), a fraction of the voxelisation's unique over N keys.
+    """
+    num_points = len(points)
+    if len(voxel_to_point) == 0 or voxel_to_point.min() < 0 or voxel_to_point.max() >= num_points:
+        return num_points == 0 and len(voxel_to_point) == 0
+    grid = torch.floor(torch.from_numpy(points).double() / voxel_size).long()
+    batch = torch.zeros(num_points, dtype=torch.int64)
+    try:
+        check_key_range(batch, grid)
+    except ValueError:
+        return False
+    keys = pack_keys(batch, grid)  # (N,)
+    representatives = torch.from_numpy(voxel_to_point)
+    voxel_keys = keys[representatives]  # (M,)
+    if len(voxel_keys) > 1 and not bool((voxel_keys[1:] > voxel_keys[:-1]).all()):
+        return False
+    slots = torch.searchsorted(voxel_keys, keys).clamp_max(len(voxel_keys) - 1)
+    if not bool((voxel_keys[slots] == keys).all()):
+        return False
+    return bool((representatives[slots] <= torch.arange(num_points)).all())
 
 
 def _digest(arrays: dict[str, np.ndarray]) -> str:
