@@ -143,3 +143,27 @@ def test_arrow_filesystem_reads_what_objstore_wrote(root: str) -> None:
     objstore.write_bytes(objstore.join(root, "t.parquet"), buffer.getvalue().to_pybytes())
     fs, path = objstore.arrow_filesystem(objstore.join(root, "t.parquet"))
     assert pq.read_table(path, filesystem=fs).column("x").to_pylist() == [1, 2, 3]
+
+
+@pytest.mark.parametrize(
+    ("status", "code", "transient"),
+    [(503, "SlowDown", True), (500, "InternalError", True), (429, "TooManyRequests", True), (400, "BadDigest", False)],
+)
+def test_throttling_and_5xx_are_retried_other_errors_are_not(
+    status: int, code: str, transient: bool, fast_retries: None
+) -> None:
+    """The errors as s3fs raises them: botocore's ClientError translated to an OSError that keeps it as cause."""
+    from botocore.exceptions import ClientError
+    from s3fs.errors import translate_boto_error
+
+    calls: list[int] = []
+
+    def failing() -> None:
+        calls.append(1)
+        response = {"Error": {"Code": code, "Message": "try later"}, "ResponseMetadata": {"HTTPStatusCode": status}}
+        raise translate_boto_error(ClientError(response, "GetObject"))
+
+    expected = objstore.ObjectStoreUnavailableError if transient else objstore.ObjectIOError
+    with pytest.raises(expected, match="s3://b/k: read"):
+        objstore.retry("s3://b/k", "read", failing)
+    assert len(calls) == (3 if transient else 1)
