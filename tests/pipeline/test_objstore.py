@@ -49,8 +49,10 @@ def test_create_is_first_writer_wins(root: str) -> None:
     assert objstore.create(key, b"winner")  # a retried create finding its own bytes: it had won
 
 
-def test_many_racing_creators_have_one_winner(root: str) -> None:
-    key = objstore.join(root, "race.json")
+def test_many_racing_creators_have_one_winner(tmp_path: Path) -> None:
+    # locally only: moto checks If-None-Match and stores the object in two steps without a lock, so truly
+    # simultaneous creates can both win there (S3 itself decides atomically); sequential races are tested above
+    key = objstore.join(str(tmp_path), "race.json")
     wins: list[bool] = []
     threads = [threading.Thread(target=lambda i=i: wins.append(objstore.create(key, b"w%d" % i))) for i in range(8)]
     for t in threads:
