@@ -12,7 +12,7 @@ if TYPE_CHECKING:
     from pipeline.archives.base import Archive
 
 
-def open_archive_option(dataset: str, root: Path) -> Archive:
+def open_archive_option(dataset: str, root: str | Path) -> Archive:
     """The archive named by ``--dataset`` / ``--root``; bad input is a usage error naming them."""
     from pipeline.archives import ArchiveError, open_archive
 

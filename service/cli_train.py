@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
 
 
 def train(
-    root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root (train and val splits)")],
+    root: Annotated[str, typer.Option(help="archive root (train and val splits): a folder or s3://bucket/prefix")],
     out: Annotated[Path, typer.Option(help="run folder: store/, teachers/, checkpoints/, epochs.csv, plots")] = Path(
         "runs/caesar"
     ),
@@ -69,7 +69,7 @@ def train(
         )
         spec = JobSpec(
             dataset=dataset,
-            archive_root=str(root.resolve()),
+            archive_root=_archive_root(root),
             pairs=PairSelection(protocol="train", split="train", max_pairs=max_pairs_per_epoch),
             teacher=TeacherSpec(version="set-per-epoch"),
             segmenter=SegmenterSpec(
@@ -109,7 +109,7 @@ def run_training(
         labeler_config(spec.labeler, spec.labeler_options)
     except LabelerOptionsError as error:
         raise typer.BadParameter(str(error), param_hint="--labeler/--labeler-option") from None
-    archive = open_archive_option(spec.dataset, Path(spec.archive_root))
+    archive = open_archive_option(spec.dataset, spec.archive_root)
     semantics = None
     if spec.segmenter is not None:
         try:
@@ -202,3 +202,14 @@ def evaluate_run(
     plot_inlier_ratio(records, out / "label_inlier_ratio.png")
     typer.echo(f"\nrun folder: {out}\n  store: {spec.store}\n  checkpoints: {out / 'checkpoints'}")
     typer.echo(f"  plots: {out}/rr_per_bin.png, average_rank.png, label_inlier_ratio.png\n  epochs: {out}/epochs.csv")
+
+
+def _archive_root(root: str) -> str:
+    """A bucket URI as given, or an existing folder made absolute; a usage error naming --root otherwise."""
+    from pipeline import objstore
+
+    if objstore.is_remote(root):
+        return root
+    if not Path(root).is_dir():
+        raise typer.BadParameter(f"{root}: no such folder", param_hint="--root")
+    return str(Path(root).resolve())
