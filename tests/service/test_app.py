@@ -61,6 +61,8 @@ class FakeDriver:
             pairs_done=self.pairs,
             pairs_failed=1,
             pairs_per_second=5.0,
+            cache_hits=7,
+            cache_replaced=1,
         )
 
 
@@ -355,6 +357,7 @@ def test_a_job_runs_to_success_with_progress_and_events(client: TestClient) -> N
     job = wait_state(client, job_id, {"succeeded"})
     assert job["pairs_done"] == job["pairs_total"] == 10 and job["shards"]["committed"] == 5
     assert job["pairs_per_second"] == 5.0 and job["eta_seconds"] is None and job["attempts"] == 1
+    assert (job["cache_hits"], job["cache_misses"], job["cache_replaced"]) == (7, 0, 1)  # the job says what it replaced
     events = client.get(f"/jobs/{job_id}/events").json()["events"]
     messages = [(e["kind"], e["message"]) for e in events]
     assert messages[0][0] == "created" and ("state", "running") in messages and ("state", "succeeded") in messages

@@ -35,6 +35,9 @@ class JobPublic(BaseModel):
     pairs_failed: int
     pairs_per_second: float
     eta_seconds: float | None
+    cache_hits: int  # scan-cache lookups of the job's shards: valid entries read
+    cache_misses: int  # no entry: computed and written
+    cache_replaced: int  # a bad entry: recomputed and replaced
     error: str
     errors: list[str]  # the latest error events (shard failures, driver warnings), newest last
     cancel_requested: bool
@@ -78,6 +81,9 @@ def _public(context: ServiceContext, record: JobRecord) -> JobPublic:
         pairs_failed=progress.pairs_failed,
         pairs_per_second=progress.pairs_per_second,
         eta_seconds=progress.eta_seconds if record.state in ("running", "cancelling") else None,
+        cache_hits=progress.cache_hits,
+        cache_misses=progress.cache_misses,
+        cache_replaced=progress.cache_replaced,
         error=progress.error,
         errors=errors,
         cancel_requested=record.cancel_requested,
