@@ -95,7 +95,12 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     assert result.output.count("mRR") == 3  # the student, the random init and FPFH
-    assert "stage 5/5" in result.output and "L_SPD n/a" in result.output and "nan" not in result.output
+    lines = result.output.splitlines()
+    assert [line.split("] ")[1].split(":")[0] for line in lines if "] stage " in line] == [
+        f"stage {n}/5" for n in range(1, 6)
+    ]  # each stage said with the time elapsed
+    epoch = next(line for line in lines if "] epoch 0:" in line)  # with the elapsed time too
+    assert "L_SPD" in epoch and "nan" not in epoch, epoch  # a value, or n/a where it does not apply
     run = tmp_path / "run"
     for name in ("rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png", "epochs.csv", "report_student.json"):
         assert (run / name).is_file(), name
