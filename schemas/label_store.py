@@ -4,7 +4,9 @@ One row per scan pair (never one per correspondence): identifiers, quality scala
 ``list<float64>`` of 16 (row-major; not a fixed-size list, which is about 3x slower to read in Arrow), and the
 correspondences and SPD targets as list columns of raw-point indices (int32) and weights (float32). Every reader
 and writer imports the names below; ``LABEL_STORE_VERSION`` is written into the store metadata, every control
-record and every Parquet file, and readers refuse any other version.
+record and every Parquet file; readers accept ``READABLE_VERSIONS`` and refuse any other. Version 2 added the
+pair's label confidence (``confidence``, its components ``confidence_<name>``, ``n_consensus``); version-1
+files read as confidence 0 with no components.
 
 Layout under the store root (``{...}`` are the format fields of the constants)::
 
@@ -26,10 +28,11 @@ import numpy as np
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field
 
-from schemas.labels import STAGES, PairLabels
+from schemas.labels import CONFIDENCE_COMPONENTS, STAGES, PairLabels
 from schemas.scan import ScanPair
 
-LABEL_STORE_VERSION = 1
+LABEL_STORE_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # version 1: before the confidence columns
 STORE_FORMAT = "caesar-label-store"
 VERSION_METADATA_KEY = b"caesar.label_store_version"  # Parquet/Arrow schema metadata of every data file
 
@@ -50,6 +53,7 @@ DATA_DIR = "teacher={teacher}/epoch={epoch}"
 DATA_FILE = DATA_DIR + "/shard={shard:05d}/part-{shard:05d}-{attempt}.parquet"
 
 TIMING_COLUMNS = tuple(f"seconds_{stage}" for stage in STAGES)  # seconds per labeler stage; null when not run
+CONFIDENCE_COLUMNS = tuple(f"confidence_{name}" for name in CONFIDENCE_COMPONENTS)  # null when not computed
 
 LABEL_STORE_SCHEMA = pa.schema(
     [
@@ -75,6 +79,10 @@ LABEL_STORE_SCHEMA = pa.schema(
         pa.field("ar_after", pa.float64(), nullable=False),
         pa.field("satr_iterations", pa.int32(), nullable=False),
         pa.field("gt_inlier_ratio", pa.float64()),  # monitoring only; null without ground truth or labels
+        pa.field("confidence", pa.float64(), nullable=False),  # in [0, 1]; 0 when not computable (error says why)
+        *(pa.field(name, pa.float64()) for name in CONFIDENCE_COLUMNS),
+        pa.field("n_consensus", pa.int32(), nullable=False),
+        pa.field("pose_margin", pa.float64()),  # null when no hypotheses were compared
         pa.field("source_index", pa.list_(pa.int32()), nullable=False),  # (M,) raw source point indices
         pa.field("target_index", pa.list_(pa.int32()), nullable=False),  # (M,) raw target point indices
         pa.field("weights", pa.list_(pa.float32()), nullable=False),  # (M,) label confidence
@@ -86,6 +94,12 @@ LABEL_STORE_SCHEMA = pa.schema(
     ],
     metadata={VERSION_METADATA_KEY: str(LABEL_STORE_VERSION).encode()},
 )
+
+
+_CONFIDENCE_FIELDS = {"confidence", *CONFIDENCE_COLUMNS, "n_consensus", "pose_margin"}
+LABEL_STORE_SCHEMA_V1 = pa.schema(
+    [f for f in LABEL_STORE_SCHEMA if f.name not in _CONFIDENCE_FIELDS], metadata={VERSION_METADATA_KEY: b"1"}
+)  # what version-1 files hold
 
 
 class LabeledPairLike(Protocol):
@@ -141,6 +155,13 @@ def rows_to_table(
         "ar_after": [lab.ar_after for lab in labels],
         "satr_iterations": [lab.satr_iterations for lab in labels],
         "gt_inlier_ratio": list(gt_inlier_ratios) if gt_inlier_ratios is not None else [None] * n,
+        "confidence": [lab.confidence for lab in labels],
+        **{
+            column: [lab.component(name) for lab in labels]
+            for column, name in zip(CONFIDENCE_COLUMNS, CONFIDENCE_COMPONENTS, strict=True)
+        },
+        "n_consensus": [lab.n_consensus for lab in labels],
+        "pose_margin": [lab.pose_margin if np.isfinite(lab.pose_margin) else None for lab in labels],
         "source_index": _list_column([lab.source_index for lab in labels], np.int32),
         "target_index": _list_column([lab.target_index for lab in labels], np.int32),
         "weights": _list_column([lab.weights for lab in labels], np.float32),
@@ -162,11 +183,13 @@ def rows_to_table(
 
 def table_to_pair_labels(table: pa.Table) -> list[PairLabels]:
     """The rows of a store table as PairLabels, in row order (timings come back in ``STAGES`` order)."""
-    check_table_version(table.schema)
-    missing = [f.name for f in LABEL_STORE_SCHEMA if f.name not in table.column_names]
+    version = check_table_version(table.schema)
+    expected = LABEL_STORE_SCHEMA if version == LABEL_STORE_VERSION else LABEL_STORE_SCHEMA_V1
+    missing = [f.name for f in expected if f.name not in table.column_names]
     if missing:
         raise ValueError(f"not a label-store table: missing columns {missing}")
     data = {name: table.column(name) for name in table.column_names}
+    confidence = _confidence_columns(data, table.num_rows)
 
     def lists(name: str, dtype: type) -> list[np.ndarray]:
         return [np.asarray(v if v is not None else [], dtype=dtype) for v in data[name].to_pylist()]
@@ -199,24 +222,46 @@ def table_to_pair_labels(table: pa.Table) -> list[PairLabels]:
                 ar_after=scalars["ar_after"][i],
                 satr_iterations=scalars["satr_iterations"][i],
                 timings=tuple((stage, s[i]) for stage, s in seconds.items() if s[i] is not None),
+                **confidence[i],
             )
         )
     return out
 
 
-def check_table_version(schema: pa.Schema) -> None:
-    """Refuse an Arrow schema written by another label-store version (or by something else)."""
+def _confidence_columns(data: dict[str, Any], n: int) -> list[dict[str, Any]]:
+    """Per row, the PairLabels fields of the confidence columns (version 1: none, confidence 0)."""
+    if "confidence" not in data:
+        return [{} for _ in range(n)]
+    values = data["confidence"].to_pylist()
+    components = {
+        name: data[col].to_pylist() for col, name in zip(CONFIDENCE_COLUMNS, CONFIDENCE_COMPONENTS, strict=True)
+    }
+    consensus, margin = data["n_consensus"].to_pylist(), data["pose_margin"].to_pylist()
+    return [
+        {
+            "confidence": values[i],
+            "confidence_components": tuple((k, v[i]) for k, v in components.items() if v[i] is not None),
+            "n_consensus": consensus[i],
+            "pose_margin": margin[i] if margin[i] is not None else float("nan"),
+        }
+        for i in range(n)
+    ]
+
+
+def check_table_version(schema: pa.Schema) -> int:
+    """The label-store version of an Arrow schema; refuses one this code does not read (or none)."""
     version = (schema.metadata or {}).get(VERSION_METADATA_KEY)
     if version is None:
         raise StoreVersionError(f"not a label-store table: no {VERSION_METADATA_KEY.decode()} in its metadata")
     check_version(int(version), "table")
+    return int(version)
 
 
 def check_version(version: object, what: str) -> None:
-    if version != LABEL_STORE_VERSION:
+    if version not in READABLE_VERSIONS:
         raise StoreVersionError(
-            f"{what} has label-store schema version {version!r}; this code reads version {LABEL_STORE_VERSION} "
-            "only (upgrade the package or migrate the store)"
+            f"{what} has label-store schema version {version!r}; this code reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))} only (upgrade the package or migrate the store)"
         )
 
 

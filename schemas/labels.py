@@ -14,6 +14,8 @@ import numpy as np
 
 LabelStatus = Literal["ok", "failed"]
 STAGES = ("describe", "segment", "dcrm", "satr", "rls", "select")  # the stage names ``timings`` may use
+# the components of a pair's label confidence (pipeline.labeler.confidence), each in [0, 1]
+CONFIDENCE_COMPONENTS = ("fit", "consensus", "support", "margin")
 
 
 def _empty(dtype: type) -> np.ndarray:
@@ -39,6 +41,10 @@ class PairLabels:
     ar_after: float = float("nan")  # after SATR (equal to ar_before when SATR is off)
     satr_iterations: int = 0
     timings: tuple[tuple[str, float], ...] = ()  # (stage, seconds) in the order the stages ran
+    n_consensus: int = 0  # proposals within the inlier threshold under the chosen (unrefined) hypothesis
+    pose_margin: float = float("nan")  # 1 - IC of the best distinct other hypothesis / IC of the chosen one
+    confidence: float = 0.0  # in [0, 1], without ground truth; 0 when it cannot be computed (error says why)
+    confidence_components: tuple[tuple[str, float], ...] = ()  # (CONFIDENCE_COMPONENTS name, value in [0, 1])
 
     def __post_init__(self) -> None:
         if self.status not in ("ok", "failed"):
@@ -54,6 +60,8 @@ class PairLabels:
         )
         if self.T_target_source.shape != (4, 4):
             raise ValueError(f"T_target_source must be 4x4, got {self.T_target_source.shape}")
+        if not 0.0 <= self.confidence <= 1.0:  # also refuses NaN
+            raise ValueError(f"confidence must be in [0, 1], got {self.confidence}")
 
     @classmethod
     def failed(cls, error: str, timings: tuple[tuple[str, float], ...] = ()) -> PairLabels:
@@ -62,6 +70,10 @@ class PairLabels:
     @property
     def num_labels(self) -> int:
         return len(self.source_index)
+
+    def component(self, name: str) -> float | None:
+        """The confidence component ``name`` (None when it was not computed)."""
+        return next((value for key, value in self.confidence_components if key == name), None)
 
     def seconds(self, stage: str) -> float:
         """Time spent in ``stage`` (0 when it did not run)."""

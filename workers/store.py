@@ -60,6 +60,9 @@ from workers.commit import CommitLog, ObjectCommitLog
 R = TypeVar("R", bound=BaseModel)
 
 
+_DUCKDB_TYPES = {"double": "DOUBLE", "int32": "INTEGER"}  # of the columns version-1 files lack
+
+
 class StoreError(ValueError):
     """A label store that cannot be opened, read or written as asked; the message says why."""
 
@@ -144,7 +147,13 @@ class LabelStore:
         files = [self.path(f.path) for e in epochs for f in e.manifest.files]
         if files and not objstore.is_remote(self.uri):
             listed = ", ".join("'" + f.replace("'", "''") + "'" for f in files)
-            con.execute(f"CREATE OR REPLACE TEMP VIEW pairs AS SELECT * FROM read_parquet([{listed}])")
+            files_sql = f"read_parquet([{listed}], union_by_name = true)"
+            present = {row[0] for row in con.execute(f"DESCRIBE SELECT * FROM {files_sql}").fetchall()}
+            # version-1 files lack the confidence columns: nulls, as the Arrow path below gives
+            nulls = "".join(
+                f", NULL::{_DUCKDB_TYPES[str(f.type)]} AS {f.name}" for f in LABEL_STORE_SCHEMA if f.name not in present
+            )
+            con.execute(f"CREATE OR REPLACE TEMP VIEW pairs AS SELECT *{nulls} FROM {files_sql}")
         else:  # other filesystems (and the empty store) through Arrow, scanned lazily by DuckDB
             con.register("_caesar_pairs", self._dataset(files))
             con.execute("CREATE OR REPLACE TEMP VIEW pairs AS SELECT * FROM _caesar_pairs")

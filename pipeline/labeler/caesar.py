@@ -170,6 +170,7 @@ class CaesarLabeler:
                 )
                 rows_src, rows_tgt, weights = rls.src_rows, rls.tgt_rows, rls.weights
                 T, pose_score = rls.T_target_source.cpu().numpy(), rls.pose_score
+                common |= {"n_consensus": rls.n_consensus, "pose_margin": rls.margin}
             else:
                 order = torch.argsort(scores, descending=True, stable=True)[: cfg.rls.num_labels]
                 rows_src, rows_tgt, weights = src[order], tgt[order], scores[order]
@@ -227,7 +228,7 @@ class EyocLabeler:
         timings = (("select", matched - start), ("rls", time.perf_counter() - matched))
         return _labels(pair.source, pair.target, rls.src_rows, rls.tgt_rows, rls.weights,
                        rls.T_target_source.cpu().numpy(), rls.pose_score, spd, n_proposals=len(src),
-                       timings=timings)  # fmt: skip
+                       n_consensus=rls.n_consensus, pose_margin=rls.margin, timings=timings)  # fmt: skip
 
 
 @register_labeler("caesar", CaesarConfig)

@@ -1,7 +1,8 @@
 """Labeling scan pairs of an archive: read, describe with the teacher, segment, label; one result per pair.
 
 This is what a worker calls. A pair whose scans cannot be read or described becomes a failed PairLabels with
-the reason, so one corrupt scan never stops a shard.
+the reason, so one corrupt scan never stops a shard. Every labeled pair gets its confidence
+(``pipeline.labeler.confidence``) from its labels and the scans' raw points.
 """
 
 from __future__ import annotations
@@ -10,11 +11,13 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 
 from pipeline.archives.base import Archive, ArchiveError
 from pipeline.fcgf import SMALL_FCGF, FCGFConfig, ResUNetBN2C, load_checkpoint
 from pipeline.labeler.base import Labeler
+from pipeline.labeler.confidence import with_confidence
 from pipeline.labeler.inputs import CloudInput, PairInput, VoxelCues, prepare_cloud
 from pipeline.scan_cache import ScanCache
 from pipeline.segmentation.base import Segmenter, SegmenterError, SegmenterOutput
@@ -72,6 +75,7 @@ class PairLabelingRunner:
         prepared: list[tuple[int, PairInput, tuple[tuple[str, float], ...]]] = []
         results: list[LabeledPair | None] = [None] * len(pairs)
         hashes: list[tuple[str, str]] = [("", "")] * len(pairs)
+        points: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # raw points of the described pairs (confidence)
         for i, pair in enumerate(pairs):
             try:
                 source, target = archive.load(pair.sequence, pair.source), archive.load(pair.sequence, pair.target)
@@ -85,8 +89,10 @@ class PairLabelingRunner:
                 results[i] = LabeledPair(pair, *hashes[i], PairLabels.failed(f"cannot describe the scans: {error}"))
                 continue
             prepared.append((i, inputs, timings))
+            points[i] = (source.points, target.points)
         labels = self.labeler.label_batch([inputs for _, inputs, _ in prepared]) if prepared else []
         for (i, _, timings), pair_labels in zip(prepared, labels, strict=True):
+            pair_labels = with_confidence(pair_labels, *points[i])
             pair_labels = replace(pair_labels, timings=timings + pair_labels.timings)
             results[i] = LabeledPair(pairs[i], *hashes[i], pair_labels)
         return [r for r in results if r is not None]

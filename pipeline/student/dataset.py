@@ -59,6 +59,7 @@ class LabeledScanPair:
     spd_source_index: np.ndarray  # (S,) int64
     spd_target_index: np.ndarray  # (S,) int64
     spd_weights: np.ndarray  # (S,) float32
+    below_confidence: bool = False  # skipped: its label confidence is below the trainer's min_confidence
 
 
 def unit_order(units: Sequence[Unit], seed: int, epoch: int) -> list[Unit]:
@@ -85,13 +86,19 @@ class LabelStoreDataset(IterableDataset[LabeledScanPair]):
         rank: int = 0,
         world_size: int = 1,
         consumed: Mapping[Unit, int] | None = None,
+        min_confidence: float = 0.0,
     ) -> None:
-        """``read_unit(unit)`` returns a pyarrow Table with READ_COLUMNS; ``consumed`` resumes an epoch."""
+        """``read_unit(unit)`` returns a pyarrow Table with READ_COLUMNS; ``consumed`` resumes an epoch.
+
+        Rows whose ``confidence`` is below ``min_confidence`` are skipped (rows of version-1 stores, which have
+        no confidence, count as 0).
+        """
         if not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, {world_size}), got {rank}")
         self.units, self.read_unit, self.archive = list(units), read_unit, archive
         self.epoch, self.seed, self.rank, self.world_size = epoch, seed, rank, world_size
         self.consumed = dict(consumed or {})
+        self.min_confidence = min_confidence
 
     def my_units(self) -> list[Unit]:
         """This rank's and this DataLoader worker's units, in order."""
@@ -104,7 +111,7 @@ class LabelStoreDataset(IterableDataset[LabeledScanPair]):
     def rows_of(self, unit: Unit) -> list[dict[str, Any]]:
         """The unit's rows in this epoch's shuffled order (all statuses; positions count every row)."""
         table = self.read_unit(unit)
-        rows = table.select(list(READ_COLUMNS)).to_pylist()
+        rows = table.select([c for c in (*READ_COLUMNS, "confidence") if c in table.column_names]).to_pylist()
         order = np.random.default_rng([self.seed, self.epoch, _unit_seed(unit)]).permutation(len(rows))
         return [rows[i] for i in order]
 
@@ -116,14 +123,19 @@ class LabelStoreDataset(IterableDataset[LabeledScanPair]):
                 if row["status"] != "ok" or not row["source_index"]:
                     yield self._skipped(unit, position, row)
                     continue
+                if self.min_confidence > 0 and (row.get("confidence") or 0.0) < self.min_confidence:
+                    yield self._skipped(unit, position, row, below_confidence=True)
+                    continue
                 yield self._join(unit, position, row)
 
-    def _skipped(self, unit: Unit, position: int, row: dict[str, Any]) -> LabeledScanPair:
-        """A placeholder for a row without labels, so that progress still counts it."""
+    def _skipped(
+        self, unit: Unit, position: int, row: dict[str, Any], below_confidence: bool = False
+    ) -> LabeledScanPair:
+        """A placeholder for a row that is not trained on, so that progress still counts it."""
         empty_i, empty_f = np.zeros(0, np.int64), np.zeros(0, np.float32)
         return LabeledScanPair(
             unit, position, row["pair_id"], None, None, np.full((4, 4), np.nan),
-            empty_i, empty_i, empty_f, empty_i, empty_i, empty_f,
+            empty_i, empty_i, empty_f, empty_i, empty_i, empty_f, below_confidence,
         )  # fmt: skip
 
     def _join(self, unit: Unit, position: int, row: dict[str, Any]) -> LabeledScanPair:

@@ -90,6 +90,7 @@ class EpochRecord:
     val_rho5: float
     label_seconds: float
     train_seconds: float
+    below_confidence: int = 0  # pairs the trainer skipped for a label confidence below min_confidence
 
 
 class UnsupervisedLoop:
@@ -173,6 +174,7 @@ class UnsupervisedLoop:
             val_rho5=rho5,
             label_seconds=labels.seconds,
             train_seconds=log.seconds,
+            below_confidence=log.below_confidence,
         )
         self.records.append(record)
         self._write_records()

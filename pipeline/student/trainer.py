@@ -47,6 +47,9 @@ class StudentConfig(BaseModel):
     lr_decay: float = Field(0.99, gt=0, le=1, description="exponential LR decay per epoch")
     checkpoint_every: int = Field(20, ge=1, description="optimiser steps between mid-epoch checkpoints")
     loader_workers: int = Field(0, ge=0, description="DataLoader worker processes reading and joining scans")
+    min_confidence: float = Field(
+        0.0, ge=0, le=1, description="skip pairs whose label confidence is below this (0: off; version-1 rows: 0)"
+    )
     seed: int = 0
 
 
@@ -54,11 +57,12 @@ class StudentConfig(BaseModel):
 class StudentEpochLog:
     epoch: int
     pairs: int  # pairs trained on (rows with labels)
-    skipped: int  # rows without labels (failed or empty)
+    skipped: int  # rows not trained on: without labels (failed or empty) or below min_confidence
     steps: int
     loss_reg: float
     loss_spd: float  # NaN when SPD was off
     seconds: float
+    below_confidence: int = 0  # of the skipped rows, those whose confidence is below min_confidence
 
 
 @dataclass(frozen=True)
@@ -149,7 +153,9 @@ class StudentTrainer:
         if self.running_epoch != epoch:
             self.running_epoch, self.consumed = epoch, {}
         use_spd = use_spd and cfg.spd.enabled and segmenter is not None
-        dataset = LabelStoreDataset(units, read_unit, self.archive, epoch, cfg.seed, consumed=self.consumed)
+        dataset = LabelStoreDataset(
+            units, read_unit, self.archive, epoch, cfg.seed, consumed=self.consumed, min_confidence=cfg.min_confidence
+        )
         loader = DataLoader(
             dataset, batch_size=cfg.batch_size, collate_fn=collate_pairs, num_workers=cfg.loader_workers
         )
@@ -157,12 +163,13 @@ class StudentTrainer:
         generator = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
         self.student.train()
         self.decoder.train()
-        pairs = skipped = steps = 0
+        pairs = skipped = steps = below = 0
         self.trained_pair_ids = []
         reg_total = spd_total = 0.0
         for batch in loader:
             items = [self._item(p, rng, segmenter if use_spd else None, cache) for p in batch if p.source is not None]
             skipped += len(batch) - len(items)
+            below += sum(p.below_confidence for p in batch)
             self.trained_pair_ids.extend(p.pair_id for p in batch if p.source is not None)
             if items:
                 reg, spd = self._step(items, generator, use_spd)
@@ -180,7 +187,7 @@ class StudentTrainer:
         n = max(steps, 1)
         return StudentEpochLog(
             epoch, pairs, skipped, steps, reg_total / n, spd_total / n if use_spd else float("nan"),
-            time.perf_counter() - start,
+            time.perf_counter() - start, below,
         )  # fmt: skip
 
     def _item(

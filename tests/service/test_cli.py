@@ -121,7 +121,7 @@ def test_label_pair_prints_the_stage_table_and_the_label_quality(synthetic_archi
         "--option", "satr.max_iterations=1", "--option", "satr.steps_per_iteration=2",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    for expected in ("dcrm", "satr", "rls", "tIR", "AR_gt", "RRE"):
+    for expected in ("dcrm", "satr", "rls", "tIR", "AR_gt", "RRE", "confidence 0.", "(fit 0.", "margin"):
         assert expected in result.output, expected
 
 

@@ -16,11 +16,15 @@ import pytest
 from pipeline import objstore
 from pipeline.labeler.runner import LabeledPair
 from schemas.label_store import (
+    CLAIM_FILE,
+    COMMIT_FILE,
     LABEL_STORE_SCHEMA,
+    LABEL_STORE_SCHEMA_V1,
     LABEL_STORE_VERSION,
     MANIFEST_FILE,
     ROW_GROUP_SIZE,
     STORE_METADATA_FILE,
+    VERSION_METADATA_KEY,
     StoreVersionError,
     rows_to_table,
     table_to_pair_labels,
@@ -129,7 +133,7 @@ def test_unknown_versions_are_refused(root: str, store: LabelStore) -> None:
     store.write_shard(shard_table(0), 0, "t0", 0, 0, "job-1")
     store.write_manifest(0, shards_planned=1)
     edit_json(store.location(MANIFEST_FILE.format(epoch=0)), schema_version=LABEL_STORE_VERSION + 1)
-    with pytest.raises(StoreVersionError, match="schema version 2"):
+    with pytest.raises(StoreVersionError, match=f"schema version {LABEL_STORE_VERSION + 1}"):
         store.epoch(0)
     edit_json(store.location(STORE_METADATA_FILE), schema_version=99)
     with pytest.raises(StoreVersionError, match="99"):
@@ -138,6 +142,67 @@ def test_unknown_versions_are_refused(root: str, store: LabelStore) -> None:
         table_to_pair_labels(shard_table(0).replace_schema_metadata({}))
     with pytest.raises(StoreNotFoundError, match="not a label store"):
         open_store(objstore.join(root, "elsewhere"))
+
+
+# the columns of a version-1 file, as that schema wrote them (before the confidence columns)
+VERSION_1_COLUMNS = (
+    "pair_id sequence source target source_scan_id target_scan_id source_hash target_hash teacher_version epoch "
+    "interval distance_m status error n_labels n_proposals T_target_source pose_score ar_before ar_after "
+    "satr_iterations gt_inlier_ratio source_index target_index weights spd_source_index spd_target_index "
+    "spd_weights seconds_describe seconds_segment seconds_dcrm seconds_satr seconds_rls seconds_select labeled_at"
+).split()
+
+
+def test_a_version_1_store_is_still_readable(store: LabelStore) -> None:
+    from service.stores import epoch_stats
+
+    assert LABEL_STORE_SCHEMA_V1.names == VERSION_1_COLUMNS
+    v2 = shard_table(0)
+    v1 = pa.Table.from_arrays([v2.column(n) for n in VERSION_1_COLUMNS], schema=LABEL_STORE_SCHEMA_V1)
+    assert v1.schema.metadata[VERSION_METADATA_KEY] == b"1"
+    record = store.write_shard(v1, 0, "t0", 0, 0, "job-1").record
+    store.write_manifest(0, shards_planned=1)
+    for rel in (STORE_METADATA_FILE, CLAIM_FILE.format(epoch=0), COMMIT_FILE.format(epoch=0, shard=0),
+                MANIFEST_FILE.format(epoch=0)):  # fmt: skip
+        edit_json(store.location(rel), schema_version=1)
+    old = open_store(store.uri)
+    epoch = old.epoch(0)
+    table = epoch.read_unit((record.file, 0))
+    assert "confidence" not in table.column_names
+    labels = table_to_pair_labels(table)
+    assert [lab.confidence for lab in labels] == [0.0, 0.0, 0.0] and labels[0].confidence_components == ()
+    np.testing.assert_array_equal(labels[0].weights, table_to_pair_labels(v2)[0].weights)
+    assert old.connect().execute("SELECT count(confidence), count(*) FROM pairs").fetchone() == (0, 3)
+    stats = epoch_stats(store.uri, "old", 0)
+    assert stats.quantiles["confidence"] is None and stats.quantiles["gt_inlier_ratio"] is not None
+    assert all(b.confidence_median is None and b.low_confidence == 0 for b in stats.by_distance)
+
+
+def test_confidence_round_trips_and_is_never_nan_in_the_store(store: LabelStore) -> None:
+    from dataclasses import replace
+
+    from service.stores import epoch_stats
+
+    rng = np.random.default_rng(5)
+    pairs = []
+    for k, confidence in enumerate((0.9, 0.3, 0.0)):
+        lp = labeled_pair(rng, 10 * k)
+        components = () if confidence == 0.0 else (("fit", 0.8), ("consensus", 0.4), ("support", 0.9), ("margin", 0.5))
+        labels = replace(lp.labels, confidence=confidence, confidence_components=components, n_consensus=40 + k)
+        pairs.append(replace(lp, pair=ScanPair("08", 10 * k, 10 * k + 3, np.eye(4), 12.0), labels=labels))
+    table = rows_to_table(pairs, "t0", 0)
+    assert table.column("confidence").to_pylist() == [0.9, 0.3, 0.0]
+    assert table.column("confidence_fit").to_pylist() == [0.8, 0.8, None]
+    assert table.column("pose_margin").null_count == 3  # NaN margins are stored as nulls
+    back = table_to_pair_labels(table)
+    assert [b.confidence for b in back] == [0.9, 0.3, 0.0] and back[0].component("margin") == 0.5
+    assert back[2].confidence_components == () and [b.n_consensus for b in back] == [40, 41, 42]
+    store.write_shard(table, 0, "t0", 0, 0, "job-1")
+    store.write_manifest(0, shards_planned=1)
+    stats = epoch_stats(store.uri, "new", 0)
+    assert stats.quantiles["confidence"] is not None and stats.quantiles["confidence"][2] == pytest.approx(0.3)
+    (ten_to_twenty,) = [b for b in stats.by_distance if b.bin == "10-20"]
+    assert ten_to_twenty.confidence_median == pytest.approx(0.3) and ten_to_twenty.low_confidence == 2
 
 
 def test_two_writers_of_a_shard_give_one_record_and_one_listed_file(store: LabelStore) -> None:
