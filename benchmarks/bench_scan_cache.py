@@ -2,10 +2,11 @@
 
 Scans: the real SemanticKITTI scan (``../shared/data/semantickitti_scan``, 123k points) and one synthetic HDL-64E
 scan, both voxelised at the labeler's 0.3 m. F_sem: the built-in UNet, from ``--segmenter-checkpoint`` or a
-seeded random init (32-d embeddings, 15 classes; its outputs are not trained, but their storage error is what is
+seeded random init (32-d embeddings, 10 classes; its outputs are not trained, but their storage error is what is
 measured here). Errors: the embedding cosine and s_sem (eq. sem_score) of every DCRM candidate pair (the feature
 top-5 of the small random teacher) between the real scan and a moved copy of it (yaw 10 deg, 2 m), float16
-entries against float32 ones; and the CAESAR labels of that pair from each cache (tIR under the known motion).
+entries against float32 ones; and the CAESAR labels of that pair from each cache (their tIR under the known
+motion, and how many labels the two share).
 Times: a cache hit (read, verify, voxel-map check) against the recompute (segmenter + saliency), median of
 ``--repeats`` runs after a warm-up, on ``--threads`` threads.
 
@@ -33,6 +34,7 @@ from pipeline.labeler.runner import PairLabelingRunner, build_teacher
 from pipeline.scan_cache import ScanCache, segmenter_hash
 from pipeline.segmentation.base import make_segmenter
 from pipeline.segmentation.unet import SegUNet, UNetConfig, save_unet_checkpoint
+from schemas.labels import PairLabels
 from schemas.scan import Scan, ScanPair
 
 REAL_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti_scan" / "000000.bin"
@@ -112,15 +114,17 @@ def storage_errors(caches: dict[str, ScanCache], source: Scan, target: Scan) -> 
     }
 
 
-def label_quality(cache: ScanCache, source: Scan, target: Scan, T_target_source: np.ndarray) -> tuple[float, int]:
-    """(tIR, number of labels) of the CAESAR labels of the pair with F_sem from ``cache``."""
+def labels_of(cache: ScanCache, source: Scan, target: Scan) -> PairLabels:
+    """The CAESAR labels of the pair with F_sem (and the saliency) from ``cache``."""
     teacher = build_teacher(None, small=True)
     runner = PairLabelingRunner(teacher, make_labeler("caesar"), cache.segmenter, cache=cache)
     [row] = runner.label(PairArchive({0: source, 1: target}), [ScanPair("real", 0, 1)])  # type: ignore[arg-type]
-    labels = row.labels
+    return row.labels
+
+
+def inlier_share(labels: PairLabels, source: Scan, target: Scan, T_target_source: np.ndarray) -> float:
     moved_src = transform_points(T_target_source, source.points[labels.source_index].astype(np.float64))
-    residual = np.linalg.norm(moved_src - target.points[labels.target_index], axis=1)
-    return float((residual < INLIER_M).mean()), labels.num_labels
+    return float((np.linalg.norm(moved_src - target.points[labels.target_index], axis=1) < INLIER_M).mean())
 
 
 def main() -> None:
@@ -176,11 +180,13 @@ def main() -> None:
           f"s_sem |err| max {errors['sem_max']:.2e} mean {errors['sem_mean']:.2e} "
           f"(mean s_sem {errors['sem_mean_value']:.3f})")  # fmt: skip
     if not args.no_labels:
-        for precision, cache in caches.items():
-            tir, count = label_quality(cache, source, target, T_target_source)
-            print(
-                f"CAESAR labels of the pair, F_sem from the {precision} cache: tIR {100 * tir:.2f} % ({count} labels)"
-            )
+        labels = {p: labels_of(c, source, target) for p, c in caches.items()}
+        pairs = {p: set(zip(x.source_index.tolist(), x.target_index.tolist(), strict=True)) for p, x in labels.items()}
+        same = len(pairs["float16"] & pairs["float32"]) / max(len(pairs["float32"]), 1)
+        tir = {p: 100 * inlier_share(x, source, target, T_target_source) for p, x in labels.items()}
+        print(f"CAESAR labels of the pair (random teacher): tIR {tir['float16']:.2f} % (float16 cache) vs "
+              f"{tir['float32']:.2f} % (float32); {100 * same:.1f} % of the float32 labels are float16 "
+              "labels too")  # fmt: skip
 
 
 if __name__ == "__main__":
