@@ -9,7 +9,8 @@ synthetic world's oracle. One row per (pair, labeler, teacher): the confidence c
 the shipped coefficients, and tIR (share of labels within 0.6 m under the ground truth). Each (labeler,
 teacher) block is appended to ``--out`` as it finishes, so ``--fit-only`` can fit what is there.
 
-Then: a logistic regression of "tIR >= 50 %" on the components (Newton steps, L2 1e-3), evaluated by 2-fold
+Then: a logistic regression of "tIR >= 50 %" on the components (Newton steps, L2 1e-3, weights kept
+non-negative by dropping the most negative component and refitting), evaluated by 2-fold
 cross-validation over source frames (a pair's rows are in one fold only): AUROC, Spearman correlation with tIR
 and the calibration curve (5 bins of predicted probability). The final fit on all rows prints the coefficients
 that ``pipeline/labeler/confidence.py`` ships; ``--fit-only`` refits from an existing ``--out``.
@@ -173,15 +174,27 @@ def check_real_pairs(args: argparse.Namespace) -> None:
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3, steps: int = 50) -> np.ndarray:
-    """(D + 1,) weights, intercept last, of a logistic regression by Newton's method."""
-    a = np.hstack([x, np.ones((len(x), 1))])
-    w = np.zeros(a.shape[1])
-    for _ in range(steps):
-        p = 1.0 / (1.0 + np.exp(-a @ w))
-        gradient = a.T @ (p - y) + l2 * w
-        hessian = (a * (p * (1 - p))[:, None]).T @ a + l2 * np.eye(len(w))
-        w -= np.linalg.solve(hessian, gradient)
-    return w
+    """(D + 1,) weights, intercept last, of a logistic regression by Newton's method, with non-negative weights.
+
+    Every component is built so that higher means better labels, so a negative weight can only come from the
+    range the training pairs cover (and would invert the confidence outside it): the most negative component
+    is dropped (weight 0) and the rest refitted until none is negative.
+    """
+    keep = list(range(x.shape[1]))
+    while True:
+        a = np.hstack([x[:, keep], np.ones((len(x), 1))])
+        w = np.zeros(a.shape[1])
+        for _ in range(steps):
+            p = 1.0 / (1.0 + np.exp(-a @ w))
+            gradient = a.T @ (p - y) + l2 * w
+            hessian = (a * (p * (1 - p))[:, None]).T @ a + l2 * np.eye(len(w))
+            w -= np.linalg.solve(hessian, gradient)
+        if w[:-1].min() >= 0:
+            break
+        keep.pop(int(np.argmin(w[:-1])))
+    full = np.zeros(x.shape[1] + 1)
+    full[keep], full[-1] = w[:-1], w[-1]
+    return full
 
 
 def predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -33,10 +33,12 @@ FIT_RADIUS_M = 0.3
 SUPPORT_SCALE = 100.0
 MIN_LABELS = 10
 MAX_POSELESS_LABELS = 2000  # labels SC2-PCR sees for a labeler without a pose (the highest weights)
-# logistic-regression weights for tIR >= 50 %, in CONFIDENCE_COMPONENTS order: hand-set starting values until
-# benchmarks/fit_confidence.py has fitted them
-COEFFICIENTS = (6.0, 4.0, 2.0, 2.0)
-INTERCEPT = -7.0
+# logistic-regression weights for tIR >= 50 %, in CONFIDENCE_COMPONENTS order, as benchmarks/fit_confidence.py
+# fitted them (non-negative) on 225 synthetic pairs (3 labelers x 3 random teachers x 25 pairs, I = 1 .. 30):
+# only ``fit`` kept a positive weight (at equal fit, more consensus or support did not mean better labels there);
+# the other components are stored for inspection. 2-fold cross-validated AUROC 0.92.
+COEFFICIENTS = (18.917, 0.0, 0.0, 0.0)
+INTERCEPT = -12.031
 
 
 def combine(components: dict[str, float]) -> float:
