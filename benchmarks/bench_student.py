@@ -3,8 +3,9 @@
 Reads ``--store`` epoch ``--epoch`` (for instance the demo's ``runs/demo/run/store``) with the archive it was
 labeled from, and times (1) the loader alone: LabelStoreDataset through a DataLoader with 0 and 2 worker
 processes (unit reads, content-hash checks, scan reads), pairs/s; (2) the whole training step of the small
-student (augmentation, voxelisation, forward, hardest-contrastive + SPD backward), pairs/s. The loader is not
-the bottleneck when its pairs/s is well above the step's.
+student (augmentation, voxelisation, forward, hardest-contrastive + SPD backward), pairs/s, without SPD and with
+SPD's F_sem by the segmenter or from a warm scan cache. The loader is not the bottleneck when its pairs/s is well
+above the step's.
 
     .venv/bin/python benchmarks/bench_student.py --store runs/demo/run/store --root runs/demo/archive/kitti \\
         --segmenter-checkpoint runs/demo/segmenter/unet.pt
@@ -31,6 +32,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     from pipeline.archives import open_archive
+    from pipeline.scan_cache import ScanCache, segmenter_hash
     from pipeline.segmentation.base import make_segmenter
     from pipeline.student.dataset import LabelStoreDataset, collate_pairs
     from pipeline.student.trainer import StudentConfig, StudentTrainer
@@ -48,19 +50,36 @@ def main() -> None:
         n = sum(len(batch) for batch in loader)
         rows.append((f"loader alone, {workers} workers", n, time.perf_counter() - start))
     segmenter = make_segmenter("unet", args.segmenter_checkpoint) if args.segmenter_checkpoint else None
-    for use_spd in (False, True) if segmenter else (False,):
-        with tempfile.TemporaryDirectory() as out:
-            trainer = StudentTrainer(archive, out, StudentConfig(), getattr(segmenter, "embedding_dim", None))
-            start = time.perf_counter()
-            log = trainer.train_epoch(epoch, labels.units(), labels.read_unit, segmenter, use_spd=use_spd)
-            assert log is not None
-            rows.append((f"training epoch ({'L_reg + SPD' if use_spd else 'L_reg'})", log.pairs,
-                         time.perf_counter() - start))  # fmt: skip
+    with tempfile.TemporaryDirectory() as cache_root:
+        cache = None
+        if segmenter is not None:  # the labeling jobs' scan cache, filled before the timed epochs (warm)
+            key = segmenter_hash("unet", args.segmenter_checkpoint)
+            cache = ScanCache(cache_root, segmenter, key, StudentConfig().fcgf.voxel_size)
+            for pair in LabelStoreDataset(labels.units(), labels.read_unit, archive, epoch):
+                for scan in (pair.source, pair.target):
+                    if scan is not None:
+                        cache.cues(scan)
+        variants = [("L_reg", False, None)]
+        if segmenter is not None:
+            variants += [
+                ("L_reg + SPD, F_sem by the segmenter", True, None),
+                ("L_reg + SPD, F_sem cached", True, cache),
+            ]
+        for name, use_spd, spd_cache in variants:
+            with tempfile.TemporaryDirectory() as out:
+                trainer = StudentTrainer(archive, out, StudentConfig(), getattr(segmenter, "embedding_dim", None))
+                start = time.perf_counter()
+                log = trainer.train_epoch(epoch, labels.units(), labels.read_unit, segmenter, use_spd, cache=spd_cache)
+                assert log is not None
+                rows.append((f"training epoch ({name})", log.pairs, time.perf_counter() - start))
     print(f"store {args.store}, epoch {epoch}, {args.threads} threads")
     print(f"{'':<34}{'pairs':>7}{'seconds':>9}{'pairs/s':>9}")
     for name, n, seconds in rows:
         print(f"{name:<34}{n:7d}{seconds:9.2f}{n / seconds:9.2f}")
-    print(f"loader (0 workers) / training step (L_reg): {rows[0][1] / rows[0][2] / (rows[2][1] / rows[2][2]):.1f}x")
+    rate = {name: n / seconds for name, n, seconds in rows}
+    print(f"loader (0 workers) / training step (L_reg): {rate[rows[0][0]] / rate[rows[2][0]]:.1f}x")
+    for name, _, _ in rows[3:]:
+        print(f"{name} / training epoch (L_reg), pairs/s: {rate[name] / rate[rows[2][0]]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ def feature_topk(
     sims, idx = [], []
     for first in range(0, len(queries), chunk):
         block = queries[first : first + chunk] @ keys.T  # (chunk, B)
-        top = torch.topk(block, k, dim=1)
+        # the nearest neighbour alone by max: 1.6x faster than topk (20k x 28k here), the first of equal maxima
+        top = torch.max(block, dim=1, keepdim=True) if k == 1 else torch.topk(block, k, dim=1)
         sims.append(top.values)
         idx.append(top.indices)
     if not sims:
