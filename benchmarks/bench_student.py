@@ -62,8 +62,8 @@ def main() -> None:
         variants = [("L_reg", False, None)]
         if segmenter is not None:
             variants += [
-                ("L_reg + SPD, F_sem by the segmenter", True, None),
-                ("L_reg + SPD, F_sem cached", True, cache),
+                ("L_reg + SPD, segmenter", True, None),
+                ("L_reg + SPD, scan cache", True, cache),
             ]
         for name, use_spd, spd_cache in variants:
             with tempfile.TemporaryDirectory() as out:
@@ -73,9 +73,9 @@ def main() -> None:
                 assert log is not None
                 rows.append((f"training epoch ({name})", log.pairs, time.perf_counter() - start))
     print(f"store {args.store}, epoch {epoch}, {args.threads} threads")
-    print(f"{'':<34}{'pairs':>7}{'seconds':>9}{'pairs/s':>9}")
+    print(f"{'':<46}{'pairs':>7}{'seconds':>9}{'pairs/s':>9}")
     for name, n, seconds in rows:
-        print(f"{name:<34}{n:7d}{seconds:9.2f}{n / seconds:9.2f}")
+        print(f"{name:<46}{n:7d}{seconds:9.2f}{n / seconds:9.2f}")
     rate = {name: n / seconds for name, n, seconds in rows}
     print(f"loader (0 workers) / training step (L_reg): {rate[rows[0][0]] / rate[rows[2][0]]:.1f}x")
     for name, _, _ in rows[3:]:
