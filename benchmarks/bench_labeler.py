@@ -8,7 +8,7 @@ built-in UNet) or the oracle. Each row runs in a fresh process (peak RSS per row
 labeling the pairs as batches of ``--batch`` (SATR adapts per batch, as in a shard).
 tIR = share of labels within 0.6 m under the ground truth, over all labels of all pairs; RRE / RTE: the
 median rotation and translation errors of the labels' poses. F_sem and the saliency come from a scan cache filled
-before the rows (steady state), except in the row "CAESAR, cold cache" (an empty cache: the first epoch's cost).
+before the rows (steady state), except in the row "CAESAR (cold cache)" (an empty cache: the first epoch's cost).
 
     .venv/bin/python benchmarks/bench_labeler.py [--pairs 8] [--teacher CKPT] [--segmenter-checkpoint CKPT]
 """
@@ -30,7 +30,7 @@ RUNS_ARCHIVE = Path("runs/synth/kitti")
 BASELINES = {"EYOC-style": ("eyoc", {}), "feature NN": ("nn", {})}
 FULL_BATCH_SATR = {"satr": {"query_sample": 0, "training_queries": 0, "reconstruction_sample": 0}}
 # rows beside Table 3's: the first epoch (an empty scan cache) and SATR's E- and M-steps over every voxel
-COST_ROWS = {"CAESAR, cold cache": ("caesar", {}), "CAESAR, full-batch SATR": ("caesar", FULL_BATCH_SATR)}
+COST_ROWS = {"CAESAR (cold cache)": ("caesar", {}), "CAESAR (full-batch SATR)": ("caesar", FULL_BATCH_SATR)}
 
 
 def rows() -> dict[str, tuple[str, dict[str, Any]]]:
@@ -167,7 +167,7 @@ def main() -> None:
         print(f"{name:<26}{100 * r['tir']:7.1f}{r['labels_per_pair']:8.0f}{r['failed']:5d}{r['rre_deg']:8.2f}"
               f"{r['rte_m']:7.2f}{r['seconds_per_pair']:8.2f}{cells}{r['peak_rss_mb']:9.0f}")  # fmt: skip
     print("F_sem and the saliency come from a warm scan cache except in the cold-cache row; RRE / RTE: medians")
-    for row in ("CAESAR", "CAESAR, cold cache", "CAESAR, full-batch SATR"):
+    for row in ("CAESAR", "CAESAR (cold cache)", "CAESAR (full-batch SATR)"):
         if row in results and "EYOC-style" in results:
             ratio = results[row]["seconds_per_pair"] / results["EYOC-style"]["seconds_per_pair"]
             print(f"{row} / EYOC-style time per pair: {ratio:.2f}x")
