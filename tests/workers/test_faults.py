@@ -169,6 +169,9 @@ def test_losing_a_worker_node_mid_job_with_archive_and_store_in_a_bucket(harness
     assert len(answer["before"]["committed"]) < N_PAIRS
 
 
+HARNESS_SEES_COMMIT_S = 1.5  # the harness polls the store every 0.05 s
+
+
 def outage_after_first_commit(spec: JobSpec, proxy: s3_server.EndpointProxy, seconds: float) -> threading.Thread:
     """A thread that waits for the job's first commit (read past the proxy), then takes the endpoint away."""
 
@@ -181,6 +184,9 @@ def outage_after_first_commit(spec: JobSpec, proxy: s3_server.EndpointProxy, sec
             except StoreNotFoundError:
                 pass
             time.sleep(0.05)
+        # the harness sees the commit through the proxy, later than this direct read: give it time to see it,
+        # or it may find the endpoint gone before it saw any commit
+        time.sleep(HARNESS_SEES_COMMIT_S)
         proxy.stop()
         time.sleep(seconds)
         proxy.start()
