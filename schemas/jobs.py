@@ -76,6 +76,13 @@ class JobSpec(BaseModel):
     cache_precision: Literal["float16", "float32"] = Field(
         "float16", description="how the cache stores F_sem: float16 (half the bytes) or float32 (exact)"
     )
+    min_confidence: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="count the ok pairs whose label confidence is below this when the epoch is published (the "
+        "job's pairs_below_confidence; nothing is dropped, `caesar train --min-confidence` does that); 0: off",
+    )
     epoch: int = Field(0, ge=0, le=100_000)
     shard_size: int = Field(8, ge=1, le=10_000, description="pairs per shard (one Ray task)")
     max_retries: int = Field(3, ge=0, le=20, description="retries of a shard after a transient failure")
@@ -122,4 +129,5 @@ class JobProgress(BaseModel):
     cache_hits: int = 0  # scan-cache lookups of this run that found a valid entry
     cache_misses: int = 0  # ... that found none (computed and written)
     cache_replaced: int = 0  # ... that found a bad entry (recomputed and replaced)
+    pairs_below_confidence: int | None = None  # published ok pairs below the spec's min_confidence; None: not counted
     error: str = ""  # why the job failed, when it did

@@ -77,6 +77,9 @@ def label(
     shard_size: Annotated[int, typer.Option(min=1, help="pairs per shard")] = 8,
     device: Annotated[str, typer.Option(help="torch device of the labeler actors")] = "cpu",
     seed: Annotated[int, typer.Option(min=0)] = 0,
+    min_confidence: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="report the pairs whose label confidence is below this")
+    ] = 0.0,
     url: UrlOpt = DEFAULT_URL,
     token: TokenOpt = None,
     idempotency_key: Annotated[str | None, typer.Option(help="same key, same job (default: the spec's hash)")] = None,
@@ -97,6 +100,7 @@ def label(
         epoch=epoch,
         shard_size=shard_size,
         device=device,
+        min_confidence=min_confidence,
     )
     final = _label_locally(spec, workers) if local else _label_remotely(spec, url, token, idempotency_key, wait)
     if final is not None and final.state != "succeeded":
@@ -280,5 +284,6 @@ def _report(final: JobProgress, job_id: str) -> None:
     typer.echo(
         f"job {job_id}: {final.state}, {final.pairs_done}/{final.pairs_total} pairs "
         f"({final.pairs_failed} failed rows, {final.shards.failed} failed shards)"
+        + ("" if final.pairs_below_confidence is None else f", {final.pairs_below_confidence} below confidence")
         + (f": {final.error}" if final.error else "")
     )

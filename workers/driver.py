@@ -31,6 +31,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from pipeline.archives import Archive, open_archive
 from pipeline.labeler.base import labeler_config
 from pipeline.objstore import ObjectStoreUnavailableError
@@ -151,6 +153,7 @@ class _JobRun:
         self.report = JobReport(JobProgress(state="running"))
         self.pairs_this_run = 0
         self.cache = CacheCounters()  # scan-cache lookups of the shards labeled this run
+        self.below_confidence: int | None = None  # counted when the epoch is published
         self.first_dispatch: float | None = None
         self.cancelling = False
         self.plan: JobPlan | None = None
@@ -238,6 +241,8 @@ class _JobRun:
         )
         if manifest.complete:
             store.collect_garbage(self.spec.epoch)
+        if self.spec.min_confidence > 0:
+            self.below_confidence = pairs_below_confidence(store, self.spec.epoch, self.spec.min_confidence)
         if self.failed:
             listed = "; ".join(f"shard {s}: {reason}" for s, reason in sorted(self.failed.items()))
             error = f"{len(self.failed)} of {len(plan.shards)} shards failed ({sorted(self.failed)}): {listed}"
@@ -421,6 +426,7 @@ class _JobRun:
             cache_hits=self.cache.hits,
             cache_misses=self.cache.misses,
             cache_replaced=self.cache.replaced,
+            pairs_below_confidence=self.below_confidence,
             error=error,
         )
 
@@ -432,6 +438,19 @@ class _JobRun:
                 self.on_progress(self.report.progress)
             except Exception:  # a broken progress sink must not stop the job
                 log.exception("job %s: on_progress failed", self.job_id)
+
+
+def pairs_below_confidence(store: LabelStore, epoch: int, threshold: float) -> int:
+    """ok rows of the published epoch whose label confidence is below ``threshold`` (what the trainer would skip
+    with --min-confidence); counted from the manifest's files, so a resumed job counts every shard."""
+    labels = store.epoch(epoch)
+    below = 0
+    for unit in labels.units():
+        table = labels.read_unit(unit, columns=["status", "confidence"])
+        ok = np.asarray(table.column("status").to_pylist()) == "ok"
+        confidence = table.column("confidence").to_numpy(zero_copy_only=False)
+        below += int((ok & (confidence < threshold)).sum())
+    return below
 
 
 def _classify(error: Exception) -> str:

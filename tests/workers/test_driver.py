@@ -134,3 +134,19 @@ def test_bad_labeler_options_fail_the_job_with_the_reason(spec_factory: Callable
     assert final.state == "failed"
     assert "LabelerOptionsError" in final.error and "no_such_option" in final.error
     assert open_store(spec.store, create=True).claim(0) is None  # refused before claiming the epoch
+
+
+def test_a_job_counts_the_published_pairs_below_its_confidence_threshold(
+    spec_factory: Callable[..., JobSpec],
+) -> None:
+    spec = spec_factory(pairs=PairSelection(protocol="eval", split="test", max_pairs=4), min_confidence=0.5)
+    final = run_job(spec, "job-confidence")
+    assert final.state == "succeeded", final.error
+    con = open_store(spec.store).connect()
+    [(below, ok)] = con.execute(
+        "SELECT count(*) FILTER (status = 'ok' AND confidence < 0.5), count(*) FILTER (status = 'ok') FROM pairs"
+    ).fetchall()
+    assert final.pairs_below_confidence == below and ok == 4
+    # the same spec without a threshold counts nothing (None, not 0: it was not asked)
+    again = run_job(spec.model_copy(update={"min_confidence": 0.0}), "job-confidence-off")
+    assert again.state == "succeeded" and again.pairs_below_confidence is None
