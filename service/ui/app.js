@@ -201,7 +201,10 @@ async function jobPage(id) {
       el("div", { class: "card" }, el("b", {}, job.pairs_failed), "failed rows"),
       el("div", { class: "card" }, el("b", {}, fmt(job.pairs_per_second)), "pairs/s"),
       el("div", { class: "card" }, el("b", {}, seconds(job.eta_seconds)), "ETA"),
-      el("div", { class: "card" }, el("b", {}, job.attempts), "attempts")
+      el("div", { class: "card" }, el("b", {}, job.attempts), "attempts"),
+      job.pairs_below_confidence === null || job.pairs_below_confidence === undefined
+        ? null
+        : el("div", { class: "card" }, el("b", {}, job.pairs_below_confidence), `below confidence ${job.spec.min_confidence}`)
     ),
     el("h2", {}, "Shards"),
     el(
@@ -287,7 +290,9 @@ async function storePage(epoch, name) {
       cell(b.total, true),
       cell(b.by_status.ok || 0, true),
       cell(b.total - (b.by_status.ok || 0), true),
-      cell(fmt(b.gt_inlier_ratio_median, 3), true)
+      cell(fmt(b.gt_inlier_ratio_median, 3), true),
+      cell(fmt(b.confidence_median, 3), true),
+      cell(b.low_confidence, true)
     )
   );
   const labels = stats.quantiles.n_labels;
@@ -315,7 +320,7 @@ async function storePage(epoch, name) {
       ],
       { bars: true, min: 0, xlabel: "distance bin (m)" }
     ),
-    table(["bin", "pairs", "ok", "failed", "median tIR"], binRows, { id: "by-distance" }),
+    table(["bin", "pairs", "ok", "failed", "median tIR", "median confidence", "confidence < 0.5"], binRows, { id: "by-distance" }),
     el("h2", {}, "Quantiles over labeled pairs"),
     table(["column", ...levels], quantileRows, { id: "quantiles" }),
     el("h2", {}, "Failed pairs"),

@@ -38,6 +38,7 @@ class JobPublic(BaseModel):
     cache_hits: int  # scan-cache lookups of the job's shards: valid entries read
     cache_misses: int  # no entry: computed and written
     cache_replaced: int  # a bad entry: recomputed and replaced
+    pairs_below_confidence: int | None  # published ok pairs below spec.min_confidence; None: not counted
     error: str
     errors: list[str]  # the latest error events (shard failures, driver warnings), newest last
     cancel_requested: bool
@@ -84,6 +85,7 @@ def _public(context: ServiceContext, record: JobRecord) -> JobPublic:
         cache_hits=progress.cache_hits,
         cache_misses=progress.cache_misses,
         cache_replaced=progress.cache_replaced,
+        pairs_below_confidence=progress.pairs_below_confidence,
         error=progress.error,
         errors=errors,
         cancel_requested=record.cancel_requested,
