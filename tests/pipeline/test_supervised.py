@@ -59,6 +59,7 @@ def test_resuming_with_another_network_is_refused(train_archive, tmp_path):
         SupervisedTrainer(train_archive, tmp_path, wider)
 
 
+@pytest.mark.usefixtures("one_torch_thread")  # two threads sum in another order each run: 40 steps at lr 0.1 diverge
 def test_training_raises_feature_match_recall_over_the_random_init(train_archive):
     """The reduced "it learns" check: 40 SGD steps on two adjacent-frame pairs (clouds cropped to 20 m) raise
     top-5 feature-match recall on those pairs well above the random init's."""
