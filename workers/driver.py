@@ -31,8 +31,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from pipeline.archives import Archive, open_archive
 from pipeline.labeler.base import labeler_config
 from pipeline.objstore import ObjectStoreUnavailableError
@@ -442,15 +440,10 @@ class _JobRun:
 
 def pairs_below_confidence(store: LabelStore, epoch: int, threshold: float) -> int:
     """ok rows of the published epoch whose label confidence is below ``threshold`` (what the trainer would skip
-    with --min-confidence); counted from the manifest's files, so a resumed job counts every shard."""
-    labels = store.epoch(epoch)
-    below = 0
-    for unit in labels.units():
-        table = labels.read_unit(unit, columns=["status", "confidence"])
-        ok = np.asarray(table.column("status").to_pylist()) == "ok"
-        confidence = table.column("confidence").to_numpy(zero_copy_only=False)
-        below += int((ok & (confidence < threshold)).sum())
-    return below
+    with --min-confidence); counted over the manifest's files, so a resumed job counts every shard."""
+    query = "SELECT count(*) FROM pairs WHERE epoch = ? AND status = 'ok' AND confidence < ?"
+    [(below,)] = store.connect().execute(query, [epoch, threshold]).fetchall()
+    return int(below)
 
 
 def _classify(error: Exception) -> str:
