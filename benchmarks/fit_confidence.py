@@ -4,24 +4,29 @@ Data: one synthetic HDL-64E train sequence (``--frames`` frames, world seed ``--
 ``--sequences 00:train:<frames>``) written to ``--root`` when it holds no archive yet. Pairs: source frames every
 ``--stride`` frames, each with targets at the intervals ``--intervals`` (up to 30 frames, 0.9-30 m apart).
 Every pair is labeled by each labeler (the EYOC-style baseline, the feature NN, CAESAR with SATR off) with each
-teacher (small FCGF random inits of the seeds in ``--teachers``; ``full``: the full-width random init), F_sem the
-synthetic world's oracle. One row per (pair, labeler, teacher): the confidence components, the confidence with
-the shipped coefficients, and tIR (share of labels within 0.6 m under the ground truth). Each (labeler,
-teacher) block is appended to ``--out`` as it finishes, so ``--fit-only`` can fit what is there.
+teacher of ``--teachers``: a number is a small FCGF random init of that seed (kind "random"), ``full`` the
+full-width random init of seed 0 (kind "random"), ``KIND=PATH`` (e.g. ``weak=runs/sup/epoch_1.pt``) or a bare
+``PATH`` (kind "checkpoint") an FCGF checkpoint; F_sem is the synthetic world's oracle. One row per (pair,
+labeler, teacher): the confidence components, the confidence as labeled, and tIR (share of labels within 0.6 m
+under the ground truth). Each (labeler, teacher) block is appended to ``--out`` as it finishes; blocks already
+in ``--out`` are skipped (so a run resumes, and new teachers add rows to old ones; the pairs must match).
 
-Then: a logistic regression of "tIR >= 50 %" on the components (Newton steps, L2 1e-3, weights kept
-non-negative by dropping the most negative component and refitting), evaluated by 2-fold
-cross-validation over source frames (a pair's rows are in one fold only): AUROC, Spearman correlation with tIR
-and the calibration curve (5 bins of predicted probability). The final fit on all rows prints the coefficients
-that ``pipeline/labeler/confidence.py`` ships; ``--fit-only`` refits from an existing ``--out``.
+Then: the confidence with the coefficients ``pipeline/labeler/confidence.py`` ships (recomputed from the
+components), and a logistic regression of "tIR >= 50 %" on the components (Newton steps, L2 1e-3, weights kept
+non-negative by dropping the most negative component and refitting), evaluated by 2-fold cross-validation over
+source frames (a pair's rows are in one fold only): AUROC with its counts of positives / negatives, Spearman
+correlation with tIR and the calibration curve (5 bins of predicted probability), pooled and per teacher kind,
+teacher and labeler. The final fit on all rows prints the coefficients to ship; ``--fit-only`` refits from an
+existing ``--out``.
 
 ``--real`` instead labels the real pairs of ../shared/data (the HDL-32E pair, the two AV2 sweeps, the
 SemanticKITTI scan against copies moved by 1 m / 5 deg and 10 m / 60 deg with 2 cm noise, 70 % of the points)
-with the EYOC-style and feature-NN labelers (CAESAR needs an F_sem checkpoint for real scans) and the small
-random teacher, and prints confidence, components and tIR per pair.
+with the EYOC-style and feature-NN labelers (CAESAR needs an F_sem checkpoint for real scans) and each teacher
+of ``--teachers`` (default: the small random init of seed 0), and prints confidence, components and tIR per pair.
 
     .venv/bin/python benchmarks/fit_confidence.py [--root runs/confidence/archive] [--out runs/confidence/rows.csv]
-    .venv/bin/python benchmarks/fit_confidence.py --real
+        [--teachers 0 1 weak=runs/sup/epoch_1.pt trained=runs/sup/last.pt]
+    .venv/bin/python benchmarks/fit_confidence.py --real [--teachers 0 trained=runs/sup/last.pt]
 """
 
 from __future__ import annotations
@@ -31,24 +36,60 @@ import csv
 import itertools
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.stats import spearmanr
 
-from schemas.labels import CONFIDENCE_COMPONENTS
+from schemas.labels import CONFIDENCE_COMPONENTS, PairLabels
+from schemas.scan import ScanPair
+
+if TYPE_CHECKING:
+    from pipeline.archives.base import Archive
+    from pipeline.fcgf import ResUNetBN2C
 
 LABELERS = {"eyoc": {}, "nn": {}, "caesar": {"satr": {"enabled": False}}}  # cheapest first
 
 
+def teacher_kind(spec: str) -> str:
+    """ "random" for a seed or ``full``, KIND for ``KIND=PATH``, "checkpoint" for a bare path."""
+    if spec.isdigit() or spec == "full":
+        return "random"
+    kind, _, path = spec.partition("=")
+    return kind if path else "checkpoint"
+
+
+def load_teacher(spec: str) -> ResUNetBN2C:
+    """The teacher a ``--teachers`` entry names (see the module docstring), in eval mode."""
+    from pipeline.labeler.runner import build_teacher
+
+    if spec.isdigit():
+        return build_teacher(None, random_seed=int(spec), small=True)
+    if spec == "full":
+        return build_teacher(None, random_seed=0)
+    kind, _, path = spec.partition("=")
+    return build_teacher(path or kind)
+
+
+def tir_of(archive: Archive, pair: ScanPair, labels: PairLabels) -> float:
+    """Share of the labels within 0.6 m under the ground truth (NaN for a failed or empty row)."""
+    from pipeline.geometry import transform_points
+
+    if labels.status != "ok" or not labels.num_labels:
+        return float("nan")
+    src = archive.load(pair.sequence, pair.source).points[labels.source_index]
+    tgt = archive.load(pair.sequence, pair.target).points[labels.target_index]
+    residual = np.linalg.norm(transform_points(pair.T_target_source, src) - tgt, axis=1)
+    return float(np.mean(residual < 0.6))
+
+
 def label_rows(args: argparse.Namespace) -> None:
-    """Label the pairs with every (labeler, teacher) and append each block of rows to ``--out`` as it finishes."""
+    """Label the pairs with every (labeler, teacher) not yet in ``--out`` and append each block as it finishes."""
     import torch
 
     from pipeline.archives import open_archive
-    from pipeline.fcgf import FCGFConfig, ResUNetBN2C
-    from pipeline.geometry import transform_points
     from pipeline.labeler.base import make_labeler
-    from pipeline.labeler.runner import PairLabelingRunner, build_teacher
+    from pipeline.labeler.runner import PairLabelingRunner
     from pipeline.pairs import with_ground_truth
     from pipeline.segmentation.base import make_segmenter
     from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
@@ -66,43 +107,44 @@ def label_rows(args: argparse.Namespace) -> None:
         for i in args.intervals
         if s + i < args.frames
     ]
-    segmenter = make_segmenter("oracle")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.unlink(missing_ok=True)
-    blocks = [(labeler, teacher) for labeler in LABELERS for teacher in args.teachers]
-    for labeler_name, teacher_name in blocks:
-        options = LABELERS[labeler_name]
-        if teacher_name == "full":
-            torch.manual_seed(0)
-            teacher = ResUNetBN2C(FCGFConfig()).eval()
-        else:
-            teacher = build_teacher(None, random_seed=int(teacher_name), small=True)
-        labeler = make_labeler(labeler_name, options)
-        runner = PairLabelingRunner(teacher, labeler, segmenter if labeler.needs_semantics else None)
-        start, rows = time.perf_counter(), []
-        for first in range(0, len(pairs), 4):
-            for row in runner.label(archive, pairs[first : first + 4]):
-                labels, pair = row.labels, row.pair
-                tir = float("nan")
-                if labels.status == "ok" and labels.num_labels:
-                    src = archive.load(pair.sequence, pair.source).points[labels.source_index]
-                    tgt = archive.load(pair.sequence, pair.target).points[labels.target_index]
-                    residual = np.linalg.norm(transform_points(pair.T_target_source, src) - tgt, axis=1)
-                    tir = float(np.mean(residual < 0.6))
-                row_values = {"labeler": labeler_name, "teacher": teacher_name, "source": pair.source,
-                              "interval": pair.target - pair.source, "distance_m": pair.distance_m,
-                              "status": labels.status, "error": labels.error, "tir": tir,
-                              "confidence": labels.confidence}  # fmt: skip
-                rows.append(row_values | {name: labels.component(name) for name in CONFIDENCE_COMPONENTS})
-        new = not out.exists()
-        with out.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            if new:
-                writer.writeheader()
-            writer.writerows(rows)
-        seconds = time.perf_counter() - start
-        print(f"{labeler_name} / teacher {teacher_name}: {len(pairs)} pairs in {seconds:.0f} s", flush=True)
+    existing = read_rows(out) if out.exists() else []
+    if existing and {(int(r["source"]), int(r["interval"])) for r in existing} != {
+        (p.source, p.target - p.source) for p in pairs
+    }:
+        raise SystemExit(f"{out} holds rows of other pairs (another --frames / --stride / --intervals)")
+    done = {(r["labeler"], r["teacher"]) for r in existing}
+    segmenter = make_segmenter("oracle")
+    for teacher_name in args.teachers:
+        teacher = load_teacher(teacher_name)
+        for labeler_name, options in LABELERS.items():
+            if (labeler_name, teacher_name) in done:
+                continue
+            labeler = make_labeler(labeler_name, options)
+            runner = PairLabelingRunner(teacher, labeler, segmenter if labeler.needs_semantics else None)
+            start, rows = time.perf_counter(), []
+            for first in range(0, len(pairs), 4):
+                for row in runner.label(archive, pairs[first : first + 4]):
+                    labels, pair = row.labels, row.pair
+                    row_values = {"labeler": labeler_name, "teacher": teacher_name, "source": pair.source,
+                                  "interval": pair.target - pair.source, "distance_m": pair.distance_m,
+                                  "status": labels.status, "error": labels.error,
+                                  "tir": tir_of(archive, pair, labels), "confidence": labels.confidence}  # fmt: skip
+                    rows.append(row_values | {name: labels.component(name) for name in CONFIDENCE_COMPONENTS})
+            new = not out.exists()
+            with out.open("a", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                if new:
+                    writer.writeheader()
+                writer.writerows(rows)
+            seconds = time.perf_counter() - start
+            print(f"{labeler_name} / teacher {teacher_name}: {len(pairs)} pairs in {seconds:.0f} s", flush=True)
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
 
 
 def real_pairs(folder: Path) -> dict[str, Path]:
@@ -150,27 +192,27 @@ def check_real_pairs(args: argparse.Namespace) -> None:
     import torch
 
     from pipeline.archives import open_archive
-    from pipeline.geometry import transform_points
     from pipeline.labeler.base import make_labeler
     from pipeline.labeler.confidence import confidence_line
-    from pipeline.labeler.runner import PairLabelingRunner, build_teacher
+    from pipeline.labeler.runner import PairLabelingRunner
     from pipeline.pairs import with_ground_truth
 
     torch.set_num_threads(args.threads)
-    teacher = build_teacher(None, random_seed=0, small=True)
     with tempfile.TemporaryDirectory() as tmp:
-        for name, root in real_pairs(Path(tmp)).items():
-            archive = open_archive("folder", root)
-            pair = with_ground_truth(archive.index("pair"), 0, 1)
-            for labeler_name in ("eyoc", "nn"):
-                [row] = PairLabelingRunner(teacher, make_labeler(labeler_name)).label(archive, [pair])
-                labels, tir = row.labels, float("nan")
-                if labels.status == "ok" and labels.num_labels:
-                    src = archive.load("pair", 0).points[labels.source_index]
-                    tgt = archive.load("pair", 1).points[labels.target_index]
-                    residual = np.linalg.norm(transform_points(pair.T_target_source, src) - tgt, axis=1)
-                    tir = float(np.mean(residual < 0.6))
-                print(f"{name:<16} {labeler_name:<7} tIR {100 * tir:5.1f} %  {confidence_line(labels)}", flush=True)
+        archives = real_pairs(Path(tmp))
+        for teacher_name in args.teachers:
+            teacher = load_teacher(teacher_name)
+            for name, root in archives.items():
+                archive = open_archive("folder", root)
+                pair = with_ground_truth(archive.index("pair"), 0, 1)
+                for labeler_name in ("eyoc", "nn"):
+                    [row] = PairLabelingRunner(teacher, make_labeler(labeler_name)).label(archive, [pair])
+                    tir = tir_of(archive, pair, row.labels)
+                    print(
+                        f"{teacher_name:<10} {name:<16} {labeler_name:<7} tIR {100 * tir:5.1f} %  "
+                        f"{confidence_line(row.labels)}",
+                        flush=True,
+                    )
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3, steps: int = 50) -> np.ndarray:
@@ -189,7 +231,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3, steps: int = 50
             gradient = a.T @ (p - y) + l2 * w
             hessian = (a * (p * (1 - p))[:, None]).T @ a + l2 * np.eye(len(w))
             w -= np.linalg.solve(hessian, gradient)
-        if w[:-1].min() >= 0:
+        if not keep or w[:-1].min() >= 0:
             break
         keep.pop(int(np.argmin(w[:-1])))
     full = np.zeros(x.shape[1] + 1)
@@ -210,58 +252,98 @@ def auroc(score: np.ndarray, y: np.ndarray) -> float:
     return float(greater / (len(pos) * len(neg)))
 
 
-def report(name: str, score: np.ndarray, tir: np.ndarray) -> None:
+def summary(score: np.ndarray, tir: np.ndarray) -> str:
+    """Rows, positives / negatives (tIR >= 50 %), AUROC, Spearman with tIR, mean score against share good."""
     y = (tir >= 0.5).astype(float)
-    rho = spearmanr(score, tir).statistic
-    print(f"{name}: {len(y)} rows, {int(y.sum())} with tIR >= 50 %; AUROC {auroc(score, y):.3f}, Spearman {rho:.3f}")
-    edges = np.linspace(0, 1, 6)
-    for low, high in itertools.pairwise(edges):
+    varies = len(np.unique(score)) > 1 and len(np.unique(tir)) > 1
+    rho = spearmanr(score, tir).statistic if varies else float("nan")
+    return (
+        f"{len(y):4d} rows ({int(y.sum())} with tIR >= 50 % / {int(len(y) - y.sum())} below): "
+        f"AUROC {auroc(score, y):.3f}, Spearman {rho:.3f}, mean {score.mean():.2f} vs share good {y.mean():.2f}"
+    )
+
+
+def report(name: str, score: np.ndarray, tir: np.ndarray, groups: dict[str, np.ndarray]) -> None:
+    """The pooled summary and calibration curve (5 bins of the score), then a summary per value of each group."""
+    y = (tir >= 0.5).astype(float)
+    print(f"{name}: {summary(score, tir)}")
+    for low, high in itertools.pairwise(np.linspace(0, 1, 6)):
         inside = (score >= low) & ((score < high) | (high == 1.0))
         if inside.any():
             print(
                 f"  confidence [{low:.1f}, {high:.1f}]: {int(inside.sum()):4d} rows, mean {score[inside].mean():.2f}, "
                 f"share with tIR >= 50 % {y[inside].mean():.2f}"
             )
+    for group, values in groups.items():
+        for value in dict.fromkeys(values):
+            inside = values == value
+            print(f"  {group} {value}: {summary(score[inside], tir[inside])}")
+
+
+def held_out(x: np.ndarray, y: np.ndarray, fold: np.ndarray) -> np.ndarray:
+    """Each row's prediction by the model fitted on the rows of the other folds."""
+    predicted = np.zeros(len(y))
+    for k in np.unique(fold):
+        predicted[fold == k] = predict(fit_logistic(x[fold != k], y[fold != k]), x[fold == k])
+    return predicted
 
 
 def main() -> None:
+    from pipeline.labeler.confidence import COEFFICIENTS, INTERCEPT, combine
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", default="runs/confidence/archive")
     parser.add_argument("--out", default="runs/confidence/rows.csv")
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--stride", type=int, default=6)
     parser.add_argument("--intervals", type=int, nargs="+", default=[1, 3, 10, 20, 30])
-    parser.add_argument("--teachers", nargs="+", default=["0", "1", "full"])
+    parser.add_argument("--teachers", nargs="+", default=None, help="seeds, full, KIND=PATH or PATH (see above)")
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--fit-only", action="store_true", help="refit from the rows in --out")
     parser.add_argument("--real", action="store_true", help="only the check on the real pairs of ../shared/data")
     args = parser.parse_args()
     if args.real:
+        args.teachers = args.teachers or ["0"]
         check_real_pairs(args)
         return
+    args.teachers = args.teachers or ["0", "1", "full"]
     out = Path(args.out)
     if not args.fit_only:
         label_rows(args)
-    with out.open() as f:
-        rows = list(csv.DictReader(f))
+    rows = read_rows(out)
     scored = [r for r in rows if r["status"] == "ok" and r["tir"] != "nan"]
     x = np.array([[float(r[name] or 0.0) for name in CONFIDENCE_COMPONENTS] for r in scored])
     tir = np.array([float(r["tir"]) for r in scored])
-    source = np.array([int(r["source"]) for r in scored])
     y = (tir >= 0.5).astype(float)
+    kind = np.array([teacher_kind(r["teacher"]) for r in scored])
+    groups = {
+        "teacher kind": kind,
+        "teacher": np.array([r["teacher"] for r in scored]),
+        "labeler": np.array([r["labeler"] for r in scored]),
+        "labeler / teacher kind": np.array([f"{r['labeler']} / {k}" for r, k in zip(scored, kind, strict=True)]),
+    }
     print(f"{len(rows)} rows, {len(scored)} labeled ({len(rows) - len(scored)} failed)")
-    report("shipped confidence", np.array([float(r["confidence"]) for r in scored]), tir)
-    fold = (source // args.stride) % 2  # alternate source frames
-    held_out = np.zeros(len(y))
-    for k in (0, 1):
-        w = fit_logistic(x[fold != k], y[fold != k])
-        held_out[fold == k] = predict(w, x[fold == k])
-    report("2-fold cross-validated refit", held_out, tir)
+    # the shipped coefficients, recomputed from the components (a row without components has confidence 0)
+    shipped = np.array([combine(dict(zip(CONFIDENCE_COMPONENTS, v, strict=True))) if r["fit"] else 0.0
+                        for r, v in zip(scored, x, strict=True)])  # fmt: skip
+    print(f"shipped: COEFFICIENTS = {COEFFICIENTS}, INTERCEPT = {INTERCEPT}")
+    report("shipped coefficients", shipped, tir, groups)
+    sources = np.unique([int(r["source"]) for r in scored])
+    fold = np.array([int(np.searchsorted(sources, int(r["source"]))) % 2 for r in scored])  # alternate sources
+    report("2-fold cross-validated refit (folds of source frames)", held_out(x, y, fold), tir, groups)
+    if len(np.unique(kind)) > 1:
+        report("refit leaving one teacher kind out", held_out(x, y, kind), tir, {"teacher kind": kind})
+    per_labeler = np.zeros(len(y))  # one model per labeler, each 2-fold cross-validated as above
+    for name in np.unique(groups["labeler"]):
+        inside = groups["labeler"] == name
+        per_labeler[inside] = held_out(x[inside], y[inside], fold[inside])
+    report("2-fold cross-validated refit, one model per labeler", per_labeler, tir, groups)
     for name, column in zip(CONFIDENCE_COMPONENTS, x.T, strict=True):
         print(f"  component {name}: AUROC {auroc(column, y):.3f}, Spearman {spearmanr(column, tir).statistic:.3f}")
     w = fit_logistic(x, y)
     print(f"fit on all rows: COEFFICIENTS = {tuple(round(float(v), 3) for v in w[:-1])}, INTERCEPT = {w[-1]:.3f}")
+    report("fit on all rows (in sample)", predict(w, x), tir, {})
 
 
 if __name__ == "__main__":
