@@ -16,6 +16,61 @@ RRE_MAX_DEG = 5.0
 RTE_MAX_M = 2.0
 
 
+@dataclass(frozen=True)
+class RecallIntervals:
+    """Bootstrap percentile intervals (low, high) of the rows' recalls on the same pairs; None for an empty bin."""
+
+    mrr: tuple[tuple[float, float], ...]  # per row
+    per_bin: tuple[tuple[tuple[float, float] | None, ...], ...]  # per row, per bin
+    mrr_difference: tuple[tuple[float, float], ...]  # per row: mRR(row) - mRR(row 0), paired over the pairs
+
+
+def bootstrap_recall(
+    distances_m: Sequence[float],
+    success: np.ndarray,
+    bins: Sequence[tuple[float, float]] = DISTANCE_BINS,
+    resamples: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> RecallIntervals:
+    """Stratified bootstrap over pairs of RR per bin and mRR for several rows evaluated on the same pairs.
+
+    success (R, N) bool: row r's outcome on pair n. Each resample draws, within every bin, as many pairs as the
+    bin holds, with replacement, the same draw for every row, so the difference to row 0 is paired. mRR averages
+    the non-empty bins, as ``summarize`` does.
+    """
+    outcome = np.asarray(success, dtype=np.float64)
+    d = np.asarray(distances_m, dtype=np.float64)
+    if outcome.ndim != 2 or outcome.shape[1] != len(d):
+        raise ValueError(f"success must be (rows, {len(d)} pairs), got {outcome.shape}")
+    rng = np.random.default_rng(seed)
+    tails = (100 * (1 - level) / 2, 100 * (1 + level) / 2)
+    bin_draws: list[np.ndarray | None] = []  # (R, resamples) RR of each bin's resamples
+    for low, high in bins:
+        members = np.flatnonzero((d >= low) & (d < high))
+        if len(members) == 0:
+            bin_draws.append(None)
+            continue
+        draw = members[rng.integers(0, len(members), size=(resamples, len(members)))]
+        bin_draws.append(outcome[:, draw].mean(axis=2))
+    filled = [draws for draws in bin_draws if draws is not None]
+    if not filled:
+        raise ValueError("no pair falls in any bin")
+    mrr = np.mean(filled, axis=0)  # (R, resamples)
+
+    def interval(values: np.ndarray) -> tuple[float, float]:
+        low, high = np.percentile(values, tails)
+        return float(low), float(high)
+
+    return RecallIntervals(
+        mrr=tuple(interval(row) for row in mrr),
+        per_bin=tuple(
+            tuple(None if draws is None else interval(draws[r]) for draws in bin_draws) for r in range(len(outcome))
+        ),
+        mrr_difference=tuple(interval(row - mrr[0]) for row in mrr),
+    )
+
+
 def rre_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """Relative rotation error arccos((trace(R_est^T R_gt) - 1) / 2) in degrees."""
     cos = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0

@@ -4,6 +4,7 @@ import pytest
 from pipeline.geometry import random_rigid, rotation_about, transform_points
 from pipeline.metrics import (
     bin_of,
+    bootstrap_recall,
     feature_match_recall,
     inlier_ratio,
     is_success,
@@ -108,3 +109,30 @@ def test_feature_match_recall_on_a_subset_estimates_the_whole():
     part = feature_match_recall(src, src, feats, noisy, np.eye(4), max_points=1000, seed=1)
     assert 0.1 < whole[1] < 0.95
     assert part[1] == pytest.approx(whole[1], abs=0.05) and part[5] == pytest.approx(whole[5], abs=0.05)
+
+
+def test_bootstrap_intervals_match_the_normal_approximation_of_a_binomial():
+    """A bin of 400 pairs at RR 0.5: the percentile interval is about +- 1.96 sqrt(p (1 - p) / n) = +- 0.049."""
+    distances = np.full(400, 7.0)
+    success = np.zeros((1, 400), dtype=bool)
+    success[0, ::2] = True
+    intervals = bootstrap_recall(distances, success, bins=((5, 10),), resamples=4000, seed=1)
+    low, high = intervals.mrr[0]
+    assert low == pytest.approx(0.451, abs=0.012) and high == pytest.approx(0.549, abs=0.012)
+    assert intervals.per_bin[0][0] == (low, high)  # one bin: mRR is its RR
+
+
+def test_bootstrap_is_stratified_paired_and_leaves_empty_bins_out():
+    rng = np.random.default_rng(0)
+    distances = np.concatenate([np.full(30, 7.0), np.full(30, 15.0)])  # [5,10) and [10,20); the rest empty
+    a = rng.random(60) < np.where(distances < 10, 0.8, 0.3)
+    success = np.stack([a, a, np.ones(60, dtype=bool)])
+    intervals = bootstrap_recall(distances, success, resamples=500, seed=0)
+    assert intervals.per_bin[0][2:] == (None, None, None)
+    point = (a[:30].mean() + a[30:].mean()) / 2  # the bins' mean, as summarize's mRR
+    low, high = intervals.mrr[0]
+    assert low <= point <= high and high - low > 0.05
+    assert intervals.mrr_difference[1] == (0.0, 0.0)  # the same outcomes under the same draws
+    assert intervals.mrr[2] == (1.0, 1.0) and intervals.mrr_difference[2][0] > 0
+    with pytest.raises(ValueError, match="rows, 60 pairs"):
+        bootstrap_recall(distances, a)
