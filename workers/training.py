@@ -27,8 +27,9 @@ def epoch_job(base: JobSpec, request: LabelRequest) -> JobSpec:
 
 
 def epoch_job_id(request: LabelRequest) -> str:
-    """Deterministic, so that a resumed loop resumes the same job from its commit records."""
-    return f"{request.teacher_version}-labels"
+    """Deterministic, so that a resumed loop resumes the same job from its commit records; the epoch is in it
+    because an overlapped loop labels two epochs with one teacher version."""
+    return f"{request.teacher_version}-labels-e{request.epoch:03d}"
 
 
 def epoch_labels(store_uri: str, epoch: int, seconds: float) -> EpochLabels:

@@ -7,6 +7,9 @@ student afterwards), and the student is validated on the validation split. Check
 validation split only, never training or test poses. ``loop.json`` records finished epochs: a crashed run
 resumes from the last finished one (the labeling job resumes from its commit records, the student from its
 mid-epoch state).
+
+With ``overlap`` the labeling job of epoch e + 1 runs while the student trains epoch e, labeled by the teacher
+of epoch e (the teacher lags one epoch: epochs 0 and 1 are both labeled by the random init).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -46,6 +50,11 @@ class LoopConfig(BaseModel):
     student: StudentConfig = StudentConfig()
     val_pairs_per_bin: int = Field(4, ge=1, description="validation pairs per distance bin (feature-match recall)")
     run_name: str = Field("caesar", pattern=r"^[A-Za-z0-9._-]+$", description="prefix of the teacher versions")
+    overlap: bool = Field(
+        False,
+        description="label epoch e + 1 with the teacher of epoch e while the student trains epoch e (the teacher "
+        "lags one epoch); pays where labeling and training have their own resources (a Ray cluster, a GPU)",
+    )
 
 
 @dataclass(frozen=True)
@@ -91,6 +100,7 @@ class EpochRecord:
     label_seconds: float
     train_seconds: float
     below_confidence: int = 0  # pairs the trainer skipped for a label confidence below min_confidence
+    wall_seconds: float = float("nan")  # the epoch's wall time: waiting for its labels, training, validation
 
 
 class UnsupervisedLoop:
@@ -130,22 +140,36 @@ class UnsupervisedLoop:
     def teacher_version(self, epoch: int) -> str:
         return f"{self.config.run_name}-e{epoch:03d}"
 
+    def label_request(self, epoch: int) -> LabelRequest:
+        """Epoch ``epoch``'s labeling job: its own teacher, or with ``overlap`` the previous epoch's."""
+        teacher = max(epoch - 1, 0) if self.config.overlap else epoch
+        return LabelRequest(epoch, self.i_max(epoch), self.teacher_path(teacher), self.teacher_version(teacher))
+
     def run(self, on_epoch: Callable[[EpochRecord], None] | None = None) -> list[EpochRecord]:
         if self.next_epoch == 0 and not self.teacher_path(0).exists():
             # epoch 0's teacher: a random init, as the paper allows (no pre-training, no identity-pose prior)
             torch.manual_seed(self.config.student.seed + 1)
             save_checkpoint(self.teacher_path(0), ResUNetBN2C(self.config.student.fcgf), {"epoch": -1})
-        for epoch in range(self.next_epoch, self.config.epochs):
-            record = self.run_epoch(epoch)
-            if on_epoch is not None:
-                on_epoch(record)
+        epochs = range(self.next_epoch, self.config.epochs)
+        # one labeling job at a time, in a thread: it waits on Ray or the service while this thread trains
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="labeling") as labeling:
+            pending: Future[EpochLabels] | None = None
+            for epoch in epochs:
+                start = time.perf_counter()
+                labels = (pending or labeling.submit(self.label_epoch, self.label_request(epoch))).result()
+                pending = None
+                if self.config.overlap and epoch + 1 < self.config.epochs:
+                    pending = labeling.submit(self.label_epoch, self.label_request(epoch + 1))
+                record = self.run_epoch(epoch, labels, start)
+                if on_epoch is not None:
+                    on_epoch(record)
         return self.records
 
-    def run_epoch(self, epoch: int) -> EpochRecord:
+    def run_epoch(self, epoch: int, labels: EpochLabels, start: float) -> EpochRecord:
+        """Train the student on epoch ``epoch``'s labels, update the teacher, validate, record (``start``: the
+        epoch's perf_counter start, before its labels were awaited)."""
         i_max = self.i_max(epoch)
         first_stage = i_max == 1
-        request = LabelRequest(epoch, i_max, self.teacher_path(epoch), self.teacher_version(epoch))
-        labels = self.label_epoch(request)
         use_spd = not first_stage  # the first stage trains without SPD (the paper)
         log = self.trainer.train_epoch(epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache)
         assert log is not None  # no early stop was requested
@@ -160,7 +184,7 @@ class UnsupervisedLoop:
         record = EpochRecord(
             epoch=epoch,
             i_max=i_max,
-            teacher_version=request.teacher_version,
+            teacher_version=self.label_request(epoch).teacher_version,
             teacher_update="copy" if first_stage else "ema",
             spd=use_spd and log.loss_spd == log.loss_spd,
             pairs=labels.pairs,
@@ -175,6 +199,7 @@ class UnsupervisedLoop:
             label_seconds=labels.seconds,
             train_seconds=log.seconds,
             below_confidence=log.below_confidence,
+            wall_seconds=time.perf_counter() - start,
         )
         self.records.append(record)
         self._write_records()

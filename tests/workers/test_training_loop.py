@@ -68,6 +68,28 @@ def test_two_epochs_label_train_and_update_the_teacher(ray_local: None, loop_arc
     assert again.next_epoch == 2 and len(again.run()) == 2
 
 
+def test_the_overlapped_loop_labels_each_epoch_with_the_previous_teacher(
+    ray_local: None, loop_archive: Path, tmp_path: Path
+) -> None:
+    """With overlap, epoch e + 1 is labeled (while epoch e trains) by epoch e's teacher; the EMA chain is unchanged."""
+    store = tmp_path / "store"
+    config = LoopConfig(
+        epochs=3, i_end=2, student=StudentConfig(fcgf=TINY), val_pairs_per_bin=1, run_name="o", overlap=True
+    )
+    archive = open_archive("kitti", loop_archive)
+    loop = UnsupervisedLoop(
+        archive, tmp_path / "run", config, in_process_labeling(base_spec(loop_archive, store)), None
+    )
+    records = loop.run()
+    assert [r.teacher_version for r in records] == ["o-e000", "o-e000", "o-e001"]
+    labels = open_store(str(store))
+    assert [labels.epoch(e).manifest.teacher_version for e in (0, 1, 2)] == ["o-e000", "o-e000", "o-e001"]
+    assert [(r.i_max, r.teacher_update) for r in records] == [(1, "copy"), (1, "copy"), (2, "ema")]
+    assert all(r.pairs_ok > 0 and r.wall_seconds > 0 for r in records)
+    for epoch in range(4):
+        load_checkpoint(tmp_path / "run" / "teachers" / f"teacher-e{epoch:03d}.pt")
+
+
 def test_an_interrupted_epoch_resumes_without_repeating_or_skipping(
     ray_local: None, loop_archive: Path, tmp_path: Path
 ) -> None:
