@@ -50,6 +50,10 @@ def train(
     min_confidence: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="the trainer skips pairs whose label confidence is below this")
     ] = 0.0,
+    spd: Annotated[bool, typer.Option(help="the student's SPD distillation (after the first stage)")] = True,
+    overlap: Annotated[
+        bool, typer.Option(help="label epoch e+1 with epoch e's teacher while the student trains epoch e")
+    ] = False,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train a student FCGF without poses: teacher labels -> store -> student -> EMA teacher, epoch by epoch."""
@@ -57,6 +61,7 @@ def train(
 
     from pipeline.fcgf import SMALL_FCGF, FCGFConfig
     from pipeline.student.loop import LoopConfig
+    from pipeline.student.spd import SpdConfig
     from pipeline.student.trainer import StudentConfig
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
 
@@ -64,8 +69,14 @@ def train(
         config = LoopConfig(
             epochs=epochs,
             i_end=i_end,
-            student=StudentConfig(fcgf=SMALL_FCGF if small else FCGFConfig(), seed=seed, min_confidence=min_confidence),
+            student=StudentConfig(
+                fcgf=SMALL_FCGF if small else FCGFConfig(),
+                spd=SpdConfig(enabled=spd),
+                seed=seed,
+                min_confidence=min_confidence,
+            ),
             run_name=f"{out.name}-{labeler}",
+            overlap=overlap,
         )
         spec = JobSpec(
             dataset=dataset,
@@ -143,7 +154,7 @@ def run_training(
             + f"epoch {r.epoch}: I_max {r.i_max}, {r.pairs_ok}/{r.pairs} pairs labeled, tIR {100 * r.tir:.1f} %, "
             f"{ar}, L_reg {r.loss_reg:.3f}, {spd}, "
             f"val rho1/rho5 {r.val_rho1:.3f}/{r.val_rho5:.3f}, labeling {r.label_seconds:.0f} s, "
-            f"training {r.train_seconds:.0f} s, teacher {r.teacher_update}"
+            f"training {r.train_seconds:.0f} s, epoch {r.wall_seconds:.0f} s, teacher {r.teacher_update}"
             + (
                 f", {r.below_confidence} pairs below confidence {config.student.min_confidence} skipped"
                 if config.student.min_confidence > 0
@@ -179,8 +190,14 @@ def evaluate_run(
     from pipeline.metrics import RecallSummary
     from pipeline.pairs import pairs_of_archive
     from pipeline.registration import RansacConfig
-    from pipeline.student.plots import plot_average_rank, plot_inlier_ratio, plot_recall_bars
+    from pipeline.student.plots import (
+        plot_average_rank,
+        plot_inlier_ratio,
+        plot_recall_bars,
+        plot_validation_recall,
+    )
 
+    typer.echo(format_epoch_table(records))
     archive = open_archive(spec.dataset, spec.archive_root)
     test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed)
     best = out / "checkpoints" / "best.pt"
@@ -200,8 +217,27 @@ def evaluate_run(
     plot_recall_bars(summaries, out / "rr_per_bin.png")
     plot_average_rank(records, out / "average_rank.png", dcrm_candidates(spec))
     plot_inlier_ratio(records, out / "label_inlier_ratio.png")
+    plot_validation_recall(records, out / "validation_recall.png")
     typer.echo(f"\nrun folder: {out}\n  store: {spec.store}\n  checkpoints: {out / 'checkpoints'}")
-    typer.echo(f"  plots: {out}/rr_per_bin.png, average_rank.png, label_inlier_ratio.png\n  epochs: {out}/epochs.csv")
+    typer.echo(
+        f"  plots: {out}/rr_per_bin.png, average_rank.png, label_inlier_ratio.png, validation_recall.png\n"
+        f"  epochs: {out}/epochs.csv"
+    )
+
+
+def format_epoch_table(records: list[EpochRecord]) -> str:
+    """The loop's trend, one line per epoch: the labels' tIR and AR, the student's validation rho_1 / rho_5."""
+
+    def cell(value: float, scale: float = 1.0, digits: int = 2) -> str:
+        return f"{scale * value:.{digits}f}" if math.isfinite(value) else "-"
+
+    lines = ["\nepoch  I_max  tIR %  AR before -> after  val rho_1 %  val rho_5 %  (best.pt: the highest rho_5)"]
+    for r in records:
+        lines.append(
+            f"{r.epoch:5d}  {r.i_max:5d}  {cell(r.tir, 100, 1):>5}  {cell(r.ar_before):>9} -> {cell(r.ar_after):<5}"
+            f"  {cell(r.val_rho1, 100, 1):>11}  {cell(r.val_rho5, 100, 1):>11}"
+        )
+    return "\n".join(lines)
 
 
 def _archive_root(root: str) -> str:

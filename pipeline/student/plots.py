@@ -1,4 +1,5 @@
-"""The run's PNG plots: RR per distance bin next to the baselines, AR before/after SATR, tIR over epochs."""
+"""The run's PNG plots: RR per distance bin next to the baselines, AR before/after SATR, tIR and the validation
+feature-match recall over epochs."""
 
 from __future__ import annotations
 
@@ -76,6 +77,24 @@ def plot_inlier_ratio(records: Sequence[EpochRecord], path: str | Path) -> None:
     ax.set_xlabel("epoch")
     ax.set_ylabel("label inlier ratio tIR (%)")
     ax.set_title("Pseudo-label inlier ratio during training")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_validation_recall(records: Sequence[EpochRecord], path: str | Path) -> None:
+    """The student's validation feature-match recall rho_1 / rho_5 after each epoch (what picks best.pt)."""
+    plt = _pyplot()
+    epochs = [r.epoch for r in records]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(epochs, [100 * r.val_rho1 for r in records], "o-", label="rho_1 (top-1)")
+    ax.plot(epochs, [100 * r.val_rho5 for r in records], "s-", label="rho_5 (top-5)")
+    ax.set_ylim(bottom=0)
+    ax.set_xticks(epochs)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("validation feature-match recall (%)")
+    ax.set_title("The student on the validation split")
+    ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

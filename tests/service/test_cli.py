@@ -102,7 +102,9 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
     epoch = next(line for line in lines if "] epoch 0:" in line)  # with the elapsed time too
     assert "L_SPD" in epoch and "nan" not in epoch, epoch  # a value, or n/a where it does not apply
     run = tmp_path / "run"
-    for name in ("rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png", "epochs.csv", "report_student.json"):
+    assert "val rho_5 %" in result.output  # the loop's trend table before the test split's
+    plots = ("rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png", "validation_recall.png")
+    for name in (*plots, "epochs.csv", "report_student.json"):
         assert (run / name).is_file(), name
     report = json.loads((run / "report_FPFH.json").read_text())
     assert report["summary"]["n_pairs"] >= 1 and report["summary"]["n_errors"] == 0

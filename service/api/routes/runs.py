@@ -17,7 +17,7 @@ from service.api.deps import Context
 from service.stores import PathNotAllowed, resolve_under, store_name
 
 LOOP_STATE = "loop.json"  # pipeline.student.loop.LOOP_STATE (not imported: it pulls in torch)
-Plot = Literal["rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png"]
+Plot = Literal["rr_per_bin.png", "average_rank.png", "label_inlier_ratio.png", "validation_recall.png"]
 PLOTS: tuple[str, ...] = get_args(Plot)
 _RUN_DEPTH = 3  # how deep under a store root a run folder may lie (0: the root itself)
 Value = str | int | float | bool | None
