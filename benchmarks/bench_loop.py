@@ -1,0 +1,246 @@
+"""The unsupervised loop's rows side by side: test mRR / RR per bin with bootstrap 95 % intervals over pairs, label
+tIR and AR per epoch, and each row's wall time (issue 14's loop benchmark).
+
+Every row runs ``caesar train``'s loop (labeling in-process on a local Ray, the student, the EMA teacher) on the
+same archive, segmenter, epochs, pairs and seed, in a fresh process, into ``OUT/<row>``; then its best student
+(chosen on the validation split) is evaluated on the same test pairs (``--eval-pairs-per-bin`` per bin, RANSAC),
+beside FPFH and the random init. The intervals come from one stratified bootstrap over the test pairs shared by
+every row (``pipeline.metrics.bootstrap_recall``), so "Δ mRR" (the row minus CAESAR) is paired.
+
+Rows: CAESAR; EYOC (the EYOC-style labeler with SPD off: the paper's baseline); EYOC-style + SPD (isolates the
+labeler); w/o SATR; w/o DCRM; CAESAR and EYOC with seed + 1 (the spread between seeds); CAESAR overlapped
+(epoch e + 1 labeled by epoch e's teacher while epoch e trains); CAESAR --min-confidence 0.5. A finished row's
+result (``OUT/<row>/row.json``) is reused, so rows can be run in separate invocations (``--rows``).
+
+    .venv/bin/python benchmarks/bench_loop.py --root runs/demo/archive/kitti \
+        --segmenter-checkpoint runs/demo/segmenter/unet.pt [--epochs 4] [--pairs-per-epoch 24] [--rows ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# the demo's CPU budget for CAESAR's SC2-PCR (service.cli_demo)
+CAESAR_OPTIONS: dict[str, Any] = {"rls": {"sc2": {"max_correspondences": 4000}}}
+
+
+@dataclass(frozen=True)
+class Row:
+    labeler: str
+    options: dict[str, Any] = field(default_factory=dict)
+    spd: bool = True
+    seed_offset: int = 0
+    overlap: bool = False
+    min_confidence: float = 0.0
+
+
+def with_caesar(overrides: dict[str, Any]) -> dict[str, Any]:
+    return CAESAR_OPTIONS | overrides
+
+
+ROWS: dict[str, Row] = {
+    "CAESAR": Row("caesar", with_caesar({})),
+    "EYOC": Row("eyoc", spd=False),
+    "EYOC-style + SPD": Row("eyoc"),
+    "w/o SATR": Row("caesar", with_caesar({"satr": {"enabled": False}})),
+    "w/o DCRM": Row("caesar", with_caesar({"use_dcrm": False})),
+    "CAESAR seed+1": Row("caesar", with_caesar({}), seed_offset=1),
+    "EYOC seed+1": Row("eyoc", spd=False, seed_offset=1),
+    "CAESAR overlapped": Row("caesar", with_caesar({}), overlap=True),
+    "CAESAR min-confidence 0.5": Row("caesar", with_caesar({}), min_confidence=0.5),
+}
+DEFAULT_ROWS = ("CAESAR", "EYOC", "EYOC-style + SPD", "w/o SATR", "w/o DCRM", "CAESAR seed+1", "EYOC seed+1")
+
+
+def folder_name(row: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in row).strip("_")
+
+
+def train_row(task: dict[str, Any]) -> dict[str, Any]:
+    """One row's loop in a fresh process (its own local Ray); returns its epoch records and wall time."""
+    import torch
+
+    torch.set_num_threads(task["threads"])
+    from pipeline.fcgf import SMALL_FCGF
+    from pipeline.student.loop import LoopConfig
+    from pipeline.student.spd import SpdConfig
+    from pipeline.student.trainer import StudentConfig
+    from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
+    from service.cli_train import run_training
+
+    row = Row(**task["row"])
+    out = Path(task["out"])
+    seed = task["seed"] + row.seed_offset
+    spec = JobSpec(
+        archive_root=task["root"],
+        pairs=PairSelection(protocol="train", split="train", max_pairs=task["pairs_per_epoch"]),
+        teacher=TeacherSpec(version="set-per-epoch"),
+        segmenter=SegmenterSpec(name="unet", checkpoint=task["segmenter_checkpoint"]),
+        labeler=row.labeler,
+        labeler_options=row.options,
+        store=str(out / "store"),
+        cache=task["cache"],  # one scan cache for every row: F_sem does not depend on the row
+        shard_size=4,
+    )
+    config = LoopConfig(
+        epochs=task["epochs"],
+        i_end=task["i_end"],
+        student=StudentConfig(
+            fcgf=SMALL_FCGF, spd=SpdConfig(enabled=row.spd), seed=seed, min_confidence=row.min_confidence
+        ),
+        run_name=folder_name(task["name"]),
+        overlap=row.overlap,
+    )
+    start = time.perf_counter()
+    records = run_training(spec, out, config, "cpu", None, None, task["workers"], "local")
+    return {"records": [asdict(r) for r in records], "loop_seconds": time.perf_counter() - start}
+
+
+def evaluate(root: str, features: str, pairs_per_bin: int, iterations: int, seed: int) -> dict[str, Any]:
+    """Test-split registration of one feature set: per-pair (distance, success) in the pairs' order."""
+    from pipeline.archives import open_archive
+    from pipeline.evaluate import EvalConfig, run_evaluation
+    from pipeline.pairs import pairs_of_archive
+    from pipeline.registration import RansacConfig
+
+    archive = open_archive("kitti", root)
+    test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed)
+    config = EvalConfig(
+        features=features, ransac=RansacConfig(max_iterations=iterations), max_pairs_per_bin=pairs_per_bin, seed=seed
+    )
+    start = time.perf_counter()
+    report = run_evaluation(archive, test, config, progress=False)
+    return {
+        "pairs": [(p.sequence, p.source, p.target) for p in report.pairs],
+        "distance_m": [p.distance_m for p in report.pairs],
+        "success": [bool(p.success) for p in report.pairs],
+        "eval_seconds": time.perf_counter() - start,
+    }
+
+
+def run_row(name: str, args: argparse.Namespace) -> dict[str, Any]:
+    out = Path(args.out) / folder_name(name)
+    done = out / "row.json"
+    if done.exists():
+        return dict(json.loads(done.read_text()))
+    task = {
+        "name": name, "row": asdict(ROWS[name]), "out": str(out), "root": str(Path(args.root).resolve()),
+        "segmenter_checkpoint": str(Path(args.segmenter_checkpoint).resolve()),
+        "cache": str(Path(args.out).resolve() / "cache"),
+        "epochs": args.epochs, "i_end": args.i_end, "pairs_per_epoch": args.pairs_per_epoch, "seed": args.seed,
+        "workers": args.workers, "threads": args.threads,
+    }  # fmt: skip
+    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+        result = pool.submit(train_row, task).result()
+    best = out / "checkpoints" / "best.pt"
+    result |= evaluate(args.root, str(best), args.eval_pairs_per_bin, args.max_iterations, args.seed)
+    result["random_init"] = str(out / "teachers" / "teacher-e000.pt")
+    done.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def baseline(name: str, features: str, args: argparse.Namespace) -> dict[str, Any]:
+    done = Path(args.out) / f"{folder_name(name)}.json"
+    if done.exists():
+        return dict(json.loads(done.read_text()))
+    result = evaluate(args.root, features, args.eval_pairs_per_bin, args.max_iterations, args.seed)
+    done.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def format_table(results: dict[str, dict[str, Any]], resamples: int) -> str:
+    """The markdown table: mRR [95 % CI], Δ mRR vs the first row [CI], RR per bin, tIR / AR per epoch, times."""
+    from pipeline.metrics import DISTANCE_BINS, bootstrap_recall, summarize
+
+    names = list(results)
+    pairs = results[names[0]]["pairs"]
+    for name in names:
+        if results[name]["pairs"] != pairs:
+            raise ValueError(f"row {name!r} was evaluated on other test pairs than {names[0]!r}")
+    distances = results[names[0]]["distance_m"]
+    success = np.array([results[n]["success"] for n in names])
+    intervals = bootstrap_recall(distances, success, resamples=resamples)
+    counts = [sum(low <= d < high for d in distances) for low, high in DISTANCE_BINS]
+    bins = " | ".join(f"[{low},{high}) n={n}" for (low, high), n in zip(DISTANCE_BINS, counts, strict=True))
+    summaries = {n: summarize(distances, results[n]["success"], [0.0] * len(distances), [0.0] * len(distances))
+                 for n in names}  # fmt: skip
+    mrr = {n: float(s.mrr or 0.0) for n, s in summaries.items()}
+    lines = [
+        f"| row | mRR [95 % CI] | Δ mRR vs {names[0]} [CI] | {bins} | label tIR % per epoch | AR after SATR "
+        "per epoch | loop min | eval min |",
+        "|---" * (7 + len(DISTANCE_BINS)) + "|",
+    ]
+    for r, name in enumerate(names):
+        res = results[name]
+        summary = summaries[name]
+        low, high = intervals.mrr[r]
+        d_low, d_high = intervals.mrr_difference[r]
+        cells = []
+        for b, ci in zip(summary.per_bin, intervals.per_bin[r], strict=True):
+            cells.append(
+                "-" if b.rr is None or ci is None else f"{100 * b.rr:.0f} [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
+            )
+        records = res.get("records", [])
+        tir = ", ".join(f"{100 * e['tir']:.0f}" for e in records) or "-"
+        ar = ", ".join("-" if e["ar_after"] != e["ar_after"] else f"{e['ar_after']:.2f}" for e in records) or "-"
+        loop = f"{res['loop_seconds'] / 60:.1f}" if "loop_seconds" in res else "-"
+        delta = "-" if r == 0 else f"{100 * (mrr[name] - mrr[names[0]]):+.1f} [{100 * d_low:+.1f}, {100 * d_high:+.1f}]"
+        lines.append(
+            f"| {name} | {100 * mrr[name]:.1f} [{100 * low:.1f}, {100 * high:.1f}] | {delta} | {' | '.join(cells)} "
+            f"| {tir} | {ar} | {loop} | {res['eval_seconds'] / 60:.1f} |"
+        )  # fmt: skip
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", default="runs/demo/archive/kitti", help="KITTI-layout archive (train/val/test)")
+    parser.add_argument("--segmenter-checkpoint", default="runs/demo/segmenter/unet.pt")
+    parser.add_argument("--out", default="runs/bench_loop")
+    parser.add_argument("--rows", default=",".join(DEFAULT_ROWS), help=f"comma-separated, of: {', '.join(ROWS)}")
+    parser.add_argument("--epochs", type=int, default=4)
+    parser.add_argument("--i-end", type=int, default=5)
+    parser.add_argument("--pairs-per-epoch", type=int, default=24)
+    parser.add_argument("--eval-pairs-per-bin", type=int, default=10)
+    parser.add_argument("--max-iterations", type=int, default=1_000_000, help="RANSAC iterations of the evaluation")
+    parser.add_argument("--workers", type=int, default=None, help="labeler actors (default: one per CPU)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads of the trainer")
+    parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    for path, what in ((args.root, "--root"), (args.segmenter_checkpoint, "--segmenter-checkpoint")):
+        if not Path(path).exists():
+            parser.error(f"{what} {path} does not exist (`make demo` builds the default archive and segmenter)")
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    unknown = sorted(set(rows) - set(ROWS))
+    if unknown:
+        parser.error(f"--rows: unknown {unknown}; known: {list(ROWS)}")
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, Any]] = {}
+    for name in rows:
+        results[name] = run_row(name, args)
+        print(f"done {name}: {results[name].get('loop_seconds', 0) / 60:.1f} min loop", flush=True)
+    first = results[rows[0]]
+    results["FPFH"] = baseline("FPFH", "fpfh", args)
+    results["random init"] = baseline("random init", first["random_init"], args)
+    table = format_table(results, args.resamples)
+    setting = (
+        f"{args.epochs} epochs x {args.pairs_per_epoch} pairs, I_max 1 -> {args.i_end}, small FCGF, seed {args.seed}; "
+        f"test: {args.eval_pairs_per_bin} pairs per bin, RANSAC {args.max_iterations} iterations; "
+        f"95 % stratified bootstrap over test pairs ({args.resamples} resamples)"
+    )
+    print(f"\n{setting}\n{table}")
+    (Path(args.out) / "bench_loop.md").write_text(f"{setting}\n\n{table}\n")
+
+
+if __name__ == "__main__":
+    main()
