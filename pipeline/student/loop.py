@@ -215,11 +215,10 @@ class UnsupervisedLoop:
         return self.out / "checkpoints" / "best.pt"
 
     def _select_best(self) -> None:
-        """best.pt = the student epoch with the highest validation rho_5 (ties: the later epoch)."""
+        """best.pt = the student epoch with the highest validation rho_5 (ties: the later epoch); the last epoch
+        when no epoch has a validation score (an archive without validation pairs)."""
         scored = [r for r in self.records if not math.isnan(r.val_rho5)]
-        if not scored:
-            return
-        best = max(scored, key=lambda r: (r.val_rho5, r.epoch))
+        best = max(scored, key=lambda r: (r.val_rho5, r.epoch)) if scored else self.records[-1]
         source = self.out / "checkpoints" / f"student-e{best.epoch:03d}.pt"
         with atomic_path(self.best_checkpoint()) as tmp:
             tmp.write_bytes(source.read_bytes())

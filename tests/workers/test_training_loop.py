@@ -68,6 +68,22 @@ def test_two_epochs_label_train_and_update_the_teacher(ray_local: None, loop_arc
     assert again.next_epoch == 2 and len(again.run()) == 2
 
 
+def test_without_validation_pairs_the_last_epoch_is_the_best_checkpoint(
+    ray_local: None, loop_archive: Path, tmp_path: Path
+) -> None:
+    config = LoopConfig(epochs=1, i_end=1, student=StudentConfig(fcgf=TINY), val_pairs_per_bin=1, run_name="n")
+    archive = open_archive("kitti", loop_archive)
+    store = tmp_path / "store"
+    loop = UnsupervisedLoop(
+        archive, tmp_path / "run", config, in_process_labeling(base_spec(loop_archive, store)), None
+    )
+    loop.val_pairs = []  # as for an archive without a validation split
+    [record] = loop.run()
+    assert record.val_rho5 != record.val_rho5  # NaN: nothing to validate on
+    best = tmp_path / "run" / "checkpoints" / "best.pt"
+    assert best.read_bytes() == (tmp_path / "run" / "checkpoints" / "student-e000.pt").read_bytes()
+
+
 def test_the_overlapped_loop_labels_each_epoch_with_the_previous_teacher(
     ray_local: None, loop_archive: Path, tmp_path: Path
 ) -> None:
