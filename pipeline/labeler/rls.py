@@ -22,7 +22,14 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from pipeline.labeler.sc2pcr import DegenerateCorrespondences, Sc2PcrConfig, consensus, generate_hypotheses, refine
+from pipeline.labeler.sc2pcr import (
+    DegenerateCorrespondences,
+    Sc2PcrConfig,
+    consensus,
+    generate_hypotheses,
+    refine,
+    top_rows,
+)
 
 PairScore = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (src_rows (K,), tgt_rows (K,)) -> (K,) in [0, 1]
 
@@ -32,7 +39,9 @@ class RlsConfig(BaseModel):
     sc2: Sc2PcrConfig = Sc2PcrConfig()
     weighted_ic: bool = Field(True, description="score hypotheses by IC * mean c over the consensus set (False: IC)")
     refine: bool = Field(True, description="refine T_k* on the proposals as SC2-PCR's final step")
-    top_m: bool = Field(True, description="keep the top num_labels by score (False: every NN within range)")
+    top_m: bool = Field(
+        True, description="keep the top num_labels by score, ties at the cut at random (False: every NN within range)"
+    )
     num_labels: int = Field(
         2500,
         ge=1,
@@ -111,9 +120,7 @@ def reliable_label_selection(
         if weights.shape != src_rows.shape:
             raise ValueError(f"pair_score returned shape {tuple(weights.shape)}, expected ({len(src_rows)},)")
     weights = weights.float().clamp(0.0, 1.0)
-    order = torch.argsort(weights, descending=True, stable=True)
-    if config.top_m:
-        order = order[: config.num_labels]
+    order = top_rows(weights, config.num_labels if config.top_m else len(weights), gen)
     return RlsResult(
         T_target_source=T,
         pose_score=float(selection[best]),

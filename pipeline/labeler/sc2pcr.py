@@ -300,11 +300,29 @@ def _subsample(
 ) -> torch.Tensor:
     if n <= limit:
         return torch.arange(n, device=device)
-    if weights is not None:
-        return torch.sort(torch.topk(weights, limit).indices).values
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    if weights is not None:
+        return torch.sort(top_rows(weights, limit, gen)).values
     pick = torch.randperm(n, generator=gen, device=gen.device)[:limit]
     return torch.sort(pick).values.to(device)
+
+
+def top_rows(weights: torch.Tensor, limit: int, generator: torch.Generator) -> torch.Tensor:
+    """Rows (min(limit, N),) int64 of the ``limit`` highest ``weights`` (N,), highest first.
+
+    Rows tied at the cut are drawn at random with ``generator`` (no draw when no tie crosses the cut), so equal
+    weights give a uniform random subset, not one end of the input order (voxel rows follow the grid's x).
+    """
+    order = torch.argsort(weights, descending=True, stable=True)
+    if limit >= len(weights):
+        return order
+    tied = weights == weights[order[limit - 1]]
+    tied_inside = int(tied[order[:limit]].sum())
+    if tied_inside == int(tied.sum()):
+        return order[:limit]
+    candidates = torch.nonzero(tied).flatten()
+    draw = torch.randperm(len(candidates), generator=generator, device=generator.device)[:tied_inside]
+    return torch.cat([order[: limit - tied_inside], candidates[draw.to(candidates.device)]])
 
 
 def consensus(

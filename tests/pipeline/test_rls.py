@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from pipeline.archives.formats import read_ply
 from pipeline.geometry import random_rigid, transform_points, voxel_downsample_indices
 from pipeline.labeler.rls import RlsConfig, reliable_label_selection
-from pipeline.labeler.sc2pcr import DegenerateCorrespondences
+from pipeline.labeler.sc2pcr import DegenerateCorrespondences, top_rows
 from pipeline.metrics import inlier_ratio, pose_errors
 
 
@@ -133,6 +133,23 @@ def test_top_m_keeps_the_best_scored_pairs_of_pair_score(voxels):
     np.testing.assert_array_equal(top.weights.numpy(), per_voxel[top.src_rows].numpy())
     np.testing.assert_array_equal(top.src_rows.numpy(), full.src_rows.numpy()[:300])  # same draw, same order
     assert float(top.weights.min()) >= float(full.weights[300:].max())
+
+
+def test_top_rows_breaks_a_tie_at_the_cut_at_random(voxels):
+    generator = torch.Generator().manual_seed(0)
+    weights = torch.tensor([0.9, 0.5, 0.5, 0.1, 0.5, 0.7])
+    state = generator.get_state()
+    assert top_rows(weights, 2, generator).tolist() == [0, 5]  # no tie at the cut: the top 2, no draw
+    assert torch.equal(generator.get_state(), state)
+    picks = {tuple(top_rows(weights, 3, generator).tolist()) for _ in range(40)}
+    assert {p[:2] for p in picks} == {(0, 5)} and {p[2] for p in picks} == {1, 2, 4}
+    # equal weights (uniform c): the labels are a random part of the NN pairs, not the lowest voxel rows
+    src, tgt, _ = voxels
+    src_rows, tgt_rows = _proposals(voxels, 2000, 0.5, np.random.default_rng(5))
+    uniform = _run(src, tgt, src_rows, tgt_rows, np.ones(2000), RlsConfig(num_labels=500),
+                   lambda s, t: torch.ones(len(s)))  # fmt: skip
+    rows = uniform.src_rows.numpy()
+    assert len(rows) == 500 and 0.35 < float(np.mean(rows < len(src) / 2)) < 0.65
 
 
 def test_rls_is_deterministic_given_the_generator(voxels):
