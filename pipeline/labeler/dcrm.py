@@ -43,7 +43,19 @@ class DcrmConfig(BaseModel):
         "value is ours: 0 drops only anti-correlated matches, so reselection never starves the pose search",
     )
     use_geometric: bool = Field(True, description="use s_geo = rho(p) rho(q); off: the factor is 1 (ablation)")
-    use_semantic: bool = Field(True, description="use s_sem; off, or a cloud without F_sem: the factor is 1")
+    use_semantic: bool = Field(
+        True,
+        description="use s_sem; off, or a cloud without F_sem: the factor is 1. Both cues off: c = 1 for every "
+        "pair ('no DCRM scores'): reselection keeps the feature nearest neighbour and c weighs nothing after it",
+    )
+    feature_weight: float = Field(
+        0.0,
+        ge=0.0,
+        description="lambda, beyond the paper: reselection keeps the candidate that maximises c * exp(lambda * s), "
+        "s its feature cosine, i.e. c times a softmax over the candidate set at temperature 1 / lambda (L_rerank's "
+        "candidate distribution at lambda = 1 / tau). 0: the paper's rule, argmax c; large: the feature nearest "
+        "neighbour unless its c is 0. The stored score stays c, which RLS weighs by either way",
+    )
     chunk: int = Field(DEFAULT_CHUNK, ge=1, description="query rows per similarity matmul of the top-K search")
 
 
@@ -298,7 +310,8 @@ def reselect(
     config: DcrmConfig,
     query_rows: torch.Tensor | None = None,
 ) -> DcrmMatches:
-    """One direction of DCRM: top-K candidates by feature similarity, the best by c, then the threshold.
+    """One direction of DCRM: top-K candidates by feature similarity, the best by c (by c exp(lambda s) with
+    ``feature_weight`` lambda > 0), then the threshold.
 
     features_src (M, d), features_tgt (N, d), L2-normalised (cosine = dot product). ``query_rows`` (Q,) int64
     limits the queries to those source rows (default: all M); candidates are always searched among all N. Ties in
@@ -313,7 +326,10 @@ def reselect(
     similarities, candidates = feature_topk(queries, features_tgt, k, chunk=config.chunk)  # (Q, K)
     num_queries = len(queries)
     scores = candidate_scores(query_cues, cues.target, candidates)  # c of all Q x K pairs
-    best = torch.argmax(scores, dim=1)  # the first maximum: the most similar among equal scores
+    criterion = scores
+    if config.feature_weight > 0:  # log(c exp(lambda s)); c = 0 gives -inf, kept only when all of a row are 0
+        criterion = scores.log() + config.feature_weight * similarities
+    best = torch.argmax(criterion, dim=1)  # the first maximum: the most similar among equal criteria
     chosen_similarity = similarities.gather(1, best[:, None])[:, 0]
     keep = torch.nonzero(chosen_similarity >= config.similarity_threshold).flatten()
     return DcrmMatches(

@@ -275,6 +275,20 @@ def test_average_rank_of_a_hand_example():
     assert kept.src_rows.tolist() == [1, 2] and kept.average_rank == pytest.approx(1.5) and kept.num_queries == 3
 
 
+def test_feature_weight_moves_reselection_from_c_to_the_feature_nearest_neighbour():
+    features_src, features_tgt, cues = hand_example()
+    # source 0: cosines (5, 4, 3) / sqrt(55) and c (0.1, 0.2, 0.3) on [t0 t1 t2]: log c + lambda s ranks t2 first
+    # for lambda < 3.0, t1 for 3.0 < lambda < 5.1, t0 above; source 2 keeps t3 (c 0.4) until lambda = 5.1
+    picks = {w: reselect(features_src, features_tgt, cues, DcrmConfig(k_candidates=3, feature_weight=w))
+             for w in (0.0, 1e-6, 3.5, 100.0)}  # fmt: skip
+    paper = reselect(features_src, features_tgt, cues, DcrmConfig(k_candidates=3))
+    for w in (0.0, 1e-6):
+        assert torch.equal(picks[w].tgt_rows, paper.tgt_rows) and torch.equal(picks[w].scores, paper.scores)
+    assert picks[3.5].tgt_rows.tolist() == [1, 4, 3] and picks[3.5].ranks.tolist() == [2, 1, 2]
+    assert picks[100.0].tgt_rows.tolist() == [0, 4, 1] and bool((picks[100.0].ranks == 1).all())
+    np.testing.assert_allclose(picks[100.0].scores.numpy(), [0.1, 0.5, 0.2])  # the stored score stays c
+
+
 def test_average_rank_gt_of_a_hand_example():
     features_src, features_tgt, cues = hand_example()
     matches = reselect(features_src, features_tgt, cues, DcrmConfig(k_candidates=3))
@@ -301,6 +315,23 @@ def test_without_cues_dcrm_is_the_feature_nearest_neighbour(small_archive):
     nearest = (pair.source.features @ pair.target.features.T).argmax(dim=1)
     assert torch.equal(result.forward.tgt_rows, nearest) and bool((result.forward.ranks == 1).all())
     assert result.average_rank == 1.0 and bool((result.forward.candidate_scores == 1).all())
+
+
+def test_feature_weight_zero_is_the_papers_rule_and_a_large_one_the_feature_nn(small_archive):
+    source, target, T_target_source = load_pair(small_archive)
+    pair = build_pair(source, target, OracleSegmenter())
+    pair = clustered_features(pair, T_target_source, saliency_sorted(pair, 0), seed=0)
+    paper = dcrm(pair, DcrmConfig())
+    assert float(paper.average_rank) > 1.5  # the cues do reselect on this pair
+    zero = dcrm(pair, DcrmConfig(feature_weight=0.0))
+    assert torch.equal(zero.forward.tgt_rows, paper.forward.tgt_rows)
+    assert torch.equal(zero.backward.tgt_rows, paper.backward.tgt_rows)
+    large = dcrm(pair, DcrmConfig(feature_weight=1e6)).forward
+    positive = large.candidate_scores[:, 0] > 0
+    assert bool(positive.float().mean() > 0.9) and float(large.ranks.double().mean()) < 1.01
+    # where c of the nearest neighbour is not 0, the pick is as similar as it (the clusters hold exact ties)
+    nearest = (pair.source.features[large.src_rows] * pair.target.features[large.candidates[:, 0]]).sum(dim=1)
+    torch.testing.assert_close(large.similarities[positive], nearest[positive], atol=1e-4, rtol=0)
 
 
 def test_reselection_gains_more_with_the_oracle_than_with_a_degraded_one(small_archive):
