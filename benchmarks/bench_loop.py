@@ -10,7 +10,9 @@ every row (``pipeline.metrics.bootstrap_recall``), so "Δ mRR" (the row minus CA
 Rows: CAESAR; EYOC (the EYOC-style labeler with SPD off: the paper's baseline); EYOC-style + SPD (isolates the
 labeler); w/o SATR; w/o DCRM; CAESAR and EYOC with seed + 1 (the spread between seeds); CAESAR overlapped
 (epoch e + 1 labeled by epoch e's teacher while epoch e trains); CAESAR --min-confidence 0.5. A finished row's
-result (``OUT/<row>/row.json``) is reused, so rows can be run in separate invocations (``--rows``).
+loop (``OUT/<row>/trained.json``) and evaluation are reused, so rows can be run in separate invocations
+(``--rows``); give a new ``--out`` when the loop settings change. The scan cache of the train split is filled
+before the rows (``caesar cache build``, not timed): every row labels from a warm cache.
 
     .venv/bin/python benchmarks/bench_loop.py --root runs/demo/archive/kitti \
         --segmenter-checkpoint runs/demo/segmenter/unet.pt [--epochs 4] [--pairs-per-epoch 24] [--rows ...]
@@ -20,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -74,6 +78,7 @@ def train_row(task: dict[str, Any]) -> dict[str, Any]:
     from pipeline.student.loop import LoopConfig
     from pipeline.student.spd import SpdConfig
     from pipeline.student.trainer import StudentConfig
+    from pipeline.supervised import AugmentConfig
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
     from service.cli_train import run_training
 
@@ -95,14 +100,20 @@ def train_row(task: dict[str, Any]) -> dict[str, Any]:
         epochs=task["epochs"],
         i_end=task["i_end"],
         student=StudentConfig(
-            fcgf=SMALL_FCGF, spd=SpdConfig(enabled=row.spd), seed=seed, min_confidence=row.min_confidence
+            fcgf=SMALL_FCGF,
+            spd=SpdConfig(enabled=row.spd),
+            augment=AugmentConfig(max_yaw_deg=task["max_yaw_deg"]),
+            seed=seed,
+            min_confidence=row.min_confidence,
         ),
+        passes=task["passes"],
+        val_pairs_per_bin=task["val_pairs_per_bin"],
         run_name=folder_name(task["name"]),
         overlap=row.overlap,
     )
-    start = time.perf_counter()
     records = run_training(spec, out, config, "cpu", None, None, task["workers"], "local")
-    return {"records": [asdict(r) for r in records], "loop_seconds": time.perf_counter() - start}
+    # the epochs' own wall times: a loop resumed after an interruption still counts every epoch once
+    return {"records": [asdict(r) for r in records], "loop_seconds": sum(r.wall_seconds for r in records)}
 
 
 def evaluate(root: str, features: str, pairs_per_bin: int, iterations: int, seed: int) -> dict[str, Any]:
@@ -128,28 +139,32 @@ def evaluate(root: str, features: str, pairs_per_bin: int, iterations: int, seed
 
 
 def run_row(name: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The row's loop (``trained.json``, reused when present; an interrupted loop resumes its run folder), then its
+    evaluation at this invocation's test settings (``eval-<pairs per bin>-<iterations>.json``, reused too)."""
     out = Path(args.out) / folder_name(name)
-    done = out / "row.json"
-    if done.exists():
-        return dict(json.loads(done.read_text()))
-    task = {
-        "name": name, "row": asdict(ROWS[name]), "out": str(out), "root": str(Path(args.root).resolve()),
-        "segmenter_checkpoint": str(Path(args.segmenter_checkpoint).resolve()),
-        "cache": str(Path(args.out).resolve() / "cache"),
-        "epochs": args.epochs, "i_end": args.i_end, "pairs_per_epoch": args.pairs_per_epoch, "seed": args.seed,
-        "workers": args.workers, "threads": args.threads,
-    }  # fmt: skip
-    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
-        result = pool.submit(train_row, task).result()
-    best = out / "checkpoints" / "best.pt"
-    result |= evaluate(args.root, str(best), args.eval_pairs_per_bin, args.max_iterations, args.seed)
-    result["random_init"] = str(out / "teachers" / "teacher-e000.pt")
-    done.write_text(json.dumps(result, indent=1))
-    return result
+    trained = out / "trained.json"
+    if not trained.exists():
+        task = {
+            "name": name, "row": asdict(ROWS[name]), "out": str(out), "root": str(Path(args.root).resolve()),
+            "segmenter_checkpoint": str(Path(args.segmenter_checkpoint).resolve()),
+            "cache": str(Path(args.out).resolve() / "cache"),
+            "epochs": args.epochs, "i_end": args.i_end, "pairs_per_epoch": args.pairs_per_epoch, "seed": args.seed,
+            "val_pairs_per_bin": args.val_pairs_per_bin, "workers": args.workers, "threads": args.threads,
+            "passes": args.passes, "max_yaw_deg": args.max_yaw_deg,
+        }  # fmt: skip
+        with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+            trained.write_text(json.dumps(pool.submit(train_row, task).result(), indent=1))
+    result = dict(json.loads(trained.read_text()))
+    evaluation = out / f"eval-{args.eval_pairs_per_bin}-{args.max_iterations}.json"
+    if not evaluation.exists():
+        best = out / "checkpoints" / "best.pt"
+        found = evaluate(args.root, str(best), args.eval_pairs_per_bin, args.max_iterations, args.seed)
+        evaluation.write_text(json.dumps(found, indent=1))
+    return result | json.loads(evaluation.read_text()) | {"random_init": str(out / "teachers" / "teacher-e000.pt")}
 
 
 def baseline(name: str, features: str, args: argparse.Namespace) -> dict[str, Any]:
-    done = Path(args.out) / f"{folder_name(name)}.json"
+    done = Path(args.out) / f"{folder_name(name)}-{args.eval_pairs_per_bin}-{args.max_iterations}.json"
     if done.exists():
         return dict(json.loads(done.read_text()))
     result = evaluate(args.root, features, args.eval_pairs_per_bin, args.max_iterations, args.seed)
@@ -210,6 +225,9 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=4)
     parser.add_argument("--i-end", type=int, default=5)
     parser.add_argument("--pairs-per-epoch", type=int, default=24)
+    parser.add_argument("--passes", type=int, default=1, help="student passes over each labeled epoch")
+    parser.add_argument("--max-yaw-deg", type=float, default=180.0, help="the student's source yaw augmentation")
+    parser.add_argument("--val-pairs-per-bin", type=int, default=4, help="validation pairs per bin (best.pt)")
     parser.add_argument("--eval-pairs-per-bin", type=int, default=10)
     parser.add_argument("--max-iterations", type=int, default=1_000_000, help="RANSAC iterations of the evaluation")
     parser.add_argument("--workers", type=int, default=None, help="labeler actors (default: one per CPU)")
@@ -225,6 +243,10 @@ def main() -> None:
     if unknown:
         parser.error(f"--rows: unknown {unknown}; known: {list(ROWS)}")
     Path(args.out).mkdir(parents=True, exist_ok=True)
+    # steady state for every row: F_sem and the saliency of the train split cached first (resumable, not timed)
+    cache = ["cache", "build", "--archive-root", args.root, "--cache-root", str(Path(args.out) / "cache"),
+             "--segmenter-checkpoint", args.segmenter_checkpoint]  # fmt: skip
+    subprocess.run([sys.executable, "-c", "from service.cli import app; app()", *cache], check=True)
     results: dict[str, dict[str, Any]] = {}
     for name in rows:
         results[name] = run_row(name, args)
@@ -234,7 +256,9 @@ def main() -> None:
     results["random init"] = baseline("random init", first["random_init"], args)
     table = format_table(results, args.resamples)
     setting = (
-        f"{args.epochs} epochs x {args.pairs_per_epoch} pairs, I_max 1 -> {args.i_end}, small FCGF, seed {args.seed}; "
+        f"{args.epochs} epochs x {args.pairs_per_epoch} pairs, I_max 1 -> {args.i_end}, small FCGF, seed {args.seed}, "
+        f"{args.passes} student passes per labeled epoch, yaw augmentation {args.max_yaw_deg:g} deg, "
+        f"{args.val_pairs_per_bin} validation pairs per bin; "
         f"test: {args.eval_pairs_per_bin} pairs per bin, RANSAC {args.max_iterations} iterations; "
         f"95 % stratified bootstrap over test pairs ({args.resamples} resamples)"
     )

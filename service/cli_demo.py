@@ -97,9 +97,11 @@ def demo(
     val_frames: Annotated[int, typer.Option(min=30, help="frames of the validation sequence")] = 80,
     test_frames: Annotated[int, typer.Option(min=60, help="frames of the test sequence")] = 160,
     seg_scans: Annotated[int, typer.Option(min=2, help="labelled training scans the segmenter learns from")] = 40,
-    epochs: Annotated[int, typer.Option(min=1, help="teacher-student epochs")] = 4,
-    i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch")] = 5,
-    pairs_per_epoch: Annotated[int, typer.Option(min=1, help="training pairs labeled per epoch")] = 24,
+    epochs: Annotated[int, typer.Option(min=1, help="teacher-student epochs")] = 3,
+    i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch")] = 3,
+    pairs_per_epoch: Annotated[int, typer.Option(min=1, help="training pairs labeled per epoch")] = 16,
+    passes: Annotated[int, typer.Option(min=1, help="student passes over each labeled epoch")] = 3,
+    max_yaw_deg: Annotated[float, typer.Option(min=0.0, max=180.0, help="the student's source yaw (degrees)")] = 0.4,
     labeler: Annotated[str, typer.Option(help="caesar, eyoc or nn")] = "caesar",
     eval_pairs_per_bin: Annotated[int, typer.Option(min=1, help="test pairs per distance bin")] = 8,
     max_iterations: Annotated[
@@ -113,6 +115,7 @@ def demo(
     from pipeline.segmentation.unet import TrainConfig, UNetConfig, scan_keys, train_unet
     from pipeline.student.loop import LoopConfig
     from pipeline.student.trainer import StudentConfig
+    from pipeline.supervised import AugmentConfig
     from pipeline.synth.archive import KITTI_DIR, SynthConfig, SynthSequence
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
     from service.cli import _synthesize
@@ -154,8 +157,15 @@ def demo(
         cache=str(run / "cache"),  # F_sem and saliency per scan: every epoch's job and the student's SPD share it
         shard_size=4,
     )
+    # CPU budget: labeling costs more than a student pass, so each labeled epoch is trained several times, and the
+    # yaw augmentation is FCGF's KITTI one (EYOC's 180 deg made the small FCGF learn ~2.5x slower here)
     config = LoopConfig(
-        epochs=epochs, i_end=i_end, student=StudentConfig(fcgf=SMALL_FCGF, seed=seed), run_name=f"demo-{labeler}"
+        epochs=epochs,
+        i_end=i_end,
+        student=StudentConfig(fcgf=SMALL_FCGF, augment=AugmentConfig(max_yaw_deg=max_yaw_deg), seed=seed),
+        val_pairs_per_bin=2,
+        passes=passes,
+        run_name=f"demo-{labeler}",
     )
     token = secrets.token_hex(DEMO_TOKEN_BYTES)
     stage("the labeling service (caesar serve in the background, a local Ray)")

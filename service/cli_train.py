@@ -51,6 +51,10 @@ def train(
         float, typer.Option(min=0.0, max=1.0, help="the trainer skips pairs whose label confidence is below this")
     ] = 0.0,
     spd: Annotated[bool, typer.Option(help="the student's SPD distillation (after the first stage)")] = True,
+    passes: Annotated[int, typer.Option(min=1, help="student passes over each labeled epoch (1: the paper's)")] = 1,
+    max_yaw_deg: Annotated[
+        float, typer.Option(min=0.0, max=180.0, help="the student's random source yaw (EYOC: 180; FCGF's KITTI: 0.4)")
+    ] = 180.0,
     overlap: Annotated[
         bool, typer.Option(help="label epoch e+1 with epoch e's teacher while the student trains epoch e")
     ] = False,
@@ -63,6 +67,7 @@ def train(
     from pipeline.student.loop import LoopConfig
     from pipeline.student.spd import SpdConfig
     from pipeline.student.trainer import StudentConfig
+    from pipeline.supervised import AugmentConfig
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
 
     try:
@@ -72,10 +77,12 @@ def train(
             student=StudentConfig(
                 fcgf=SMALL_FCGF if small else FCGFConfig(),
                 spd=SpdConfig(enabled=spd),
+                augment=AugmentConfig(max_yaw_deg=max_yaw_deg),
                 seed=seed,
                 min_confidence=min_confidence,
             ),
             run_name=f"{out.name}-{labeler}",
+            passes=passes,
             overlap=overlap,
         )
         spec = JobSpec(

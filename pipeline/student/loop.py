@@ -50,6 +50,12 @@ class LoopConfig(BaseModel):
     student: StudentConfig = StudentConfig()
     val_pairs_per_bin: int = Field(4, ge=1, description="validation pairs per distance bin (feature-match recall)")
     run_name: str = Field("caesar", pattern=r"^[A-Za-z0-9._-]+$", description="prefix of the teacher versions")
+    passes: int = Field(
+        1,
+        ge=1,
+        description="student passes over each store epoch, each with its own shuffle and augmentations (1: the "
+        "paper's one pass per labeled epoch); more passes buy training where labeling is the expensive part",
+    )
     overlap: bool = Field(
         False,
         description="label epoch e + 1 with the teacher of epoch e while the student trains epoch e (the teacher "
@@ -101,6 +107,11 @@ class EpochRecord:
     train_seconds: float
     below_confidence: int = 0  # pairs the trainer skipped for a label confidence below min_confidence
     wall_seconds: float = float("nan")  # the epoch's wall time: waiting for its labels, training, validation
+
+
+def _mean(values: list[float]) -> float:
+    """The passes' mean; NaN when no pass ran in this process (all finished before an interruption)."""
+    return sum(values) / len(values) if values else float("nan")
 
 
 class UnsupervisedLoop:
@@ -171,8 +182,15 @@ class UnsupervisedLoop:
         i_max = self.i_max(epoch)
         first_stage = i_max == 1
         use_spd = not first_stage  # the first stage trains without SPD (the paper)
-        log = self.trainer.train_epoch(epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache)
-        assert log is not None  # no early stop was requested
+        logs = []
+        for student_epoch in range(epoch * self.config.passes, (epoch + 1) * self.config.passes):
+            if student_epoch <= self.trainer.epoch_done:
+                continue  # a pass finished before an interruption
+            log = self.trainer.train_epoch(
+                student_epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache
+            )
+            assert log is not None  # no early stop was requested
+            logs.append(log)
         teacher, _ = load_checkpoint(self.teacher_path(epoch), self.device)
         if first_stage:
             copy_into(teacher, self.trainer.student)
@@ -186,19 +204,19 @@ class UnsupervisedLoop:
             i_max=i_max,
             teacher_version=self.label_request(epoch).teacher_version,
             teacher_update="copy" if first_stage else "ema",
-            spd=use_spd and log.loss_spd == log.loss_spd,
+            spd=use_spd and any(g.loss_spd == g.loss_spd for g in logs),
             pairs=labels.pairs,
             pairs_ok=labels.pairs_ok,
             tir=labels.mean_gt_inlier_ratio,
             ar_before=labels.mean_ar_before,
             ar_after=labels.mean_ar_after,
-            loss_reg=log.loss_reg,
-            loss_spd=log.loss_spd,
+            loss_reg=_mean([g.loss_reg for g in logs]),
+            loss_spd=_mean([g.loss_spd for g in logs]),
             val_rho1=rho1,
             val_rho5=rho5,
             label_seconds=labels.seconds,
-            train_seconds=log.seconds,
-            below_confidence=log.below_confidence,
+            train_seconds=sum(g.seconds for g in logs),
+            below_confidence=max((g.below_confidence for g in logs), default=0),
             wall_seconds=time.perf_counter() - start,
         )
         self.records.append(record)

@@ -87,10 +87,11 @@ def test_without_validation_pairs_the_last_epoch_is_the_best_checkpoint(
 def test_the_overlapped_loop_labels_each_epoch_with_the_previous_teacher(
     ray_local: None, loop_archive: Path, tmp_path: Path
 ) -> None:
-    """With overlap, epoch e + 1 is labeled (while epoch e trains) by epoch e's teacher; the EMA chain is unchanged."""
+    """With overlap, epoch e + 1 is labeled (while epoch e trains) by epoch e's teacher; the EMA chain is unchanged.
+    With two passes the student trains each store epoch twice (student epochs 0..5)."""
     store = tmp_path / "store"
     config = LoopConfig(
-        epochs=3, i_end=2, student=StudentConfig(fcgf=TINY), val_pairs_per_bin=1, run_name="o", overlap=True
+        epochs=3, i_end=2, student=StudentConfig(fcgf=TINY), val_pairs_per_bin=1, run_name="o", overlap=True, passes=2
     )
     archive = open_archive("kitti", loop_archive)
     loop = UnsupervisedLoop(
@@ -104,6 +105,7 @@ def test_the_overlapped_loop_labels_each_epoch_with_the_previous_teacher(
     assert all(r.pairs_ok > 0 and r.wall_seconds > 0 for r in records)
     for epoch in range(4):
         load_checkpoint(tmp_path / "run" / "teachers" / f"teacher-e{epoch:03d}.pt")
+    assert loop.trainer.epoch_done == 5
 
 
 def test_an_interrupted_epoch_resumes_without_repeating_or_skipping(
