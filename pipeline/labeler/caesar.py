@@ -34,7 +34,13 @@ class CaesarConfig(BaseModel):
     use_dcrm: bool = Field(
         True,
         description="off ('w/o DCRM'): one candidate per voxel (K = 1), so the proposals are the feature nearest "
-        "neighbours; their c still weighs RLS",
+        "neighbours, and c = s_geo s_sem still weighs RLS (SC2-PCR takes the proposals of highest c, the weighted "
+        "IC, the top-M cut and the label weights). With K = 1, L_rerank is 0 and AR stays 1, so SATR's stop rule "
+        "ends the loop after one M-step, which trains only R and L_rec. The row 'no DCRM scores' instead keeps K "
+        "and turns both cues off: c = 1 everywhere, so the proposals are again the feature nearest neighbours (AR "
+        "1, one M-step, L_rerank pulling each voxel to its nearest candidate), SC2-PCR's subsample of the "
+        "proposals and RLS's top-M cut are random subsets, the hypothesis is chosen by IC alone and every label "
+        "weighs 1",
     )
     use_rls: bool = Field(
         True,
@@ -64,6 +70,7 @@ class EyocConfig(BaseModel):
 ABLATIONS: dict[str, dict[str, Any]] = {
     "CAESAR": {},
     "w/o DCRM": {"use_dcrm": False},
+    "no DCRM scores": {"dcrm": {"use_geometric": False, "use_semantic": False}},
     "DCRM s_sem only": {"dcrm": {"use_geometric": False}},
     "DCRM s_geo only": {"dcrm": {"use_semantic": False}},
     "w/o SATR": {"satr": {"enabled": False}},
@@ -74,7 +81,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "weighted IC -> IC": {"rls": {"weighted_ic": False}},
     "w/o top-M": {"rls": {"top_m": False}},
 }
-"""Table 3's labeler rows as CaesarConfig overrides (w/o SPD and SPD -> L1 are the student's)."""
+"""Table 3's labeler rows as CaesarConfig overrides (w/o SPD and SPD -> L1 are the student's), and 'no DCRM
+scores' (not a row of the paper): uniform c, which separates DCRM's scoring from its reselection among the top K."""
 
 
 def _mutual_rows(

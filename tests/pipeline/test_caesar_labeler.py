@@ -12,9 +12,12 @@ from pipeline.archives import open_archive
 from pipeline.geometry import transform_points
 from pipeline.labeler.base import LabelerOptionsError, labeler_config, make_labeler
 from pipeline.labeler.caesar import ABLATIONS
+from pipeline.labeler.inputs import PairInput, prepare_cloud
+from pipeline.labeler.knn import feature_topk
 from pipeline.labeler.runner import PairLabelingRunner, build_teacher
 from pipeline.pairs import pairs_of_archive
 from pipeline.segmentation.base import make_segmenter
+from pipeline.segmentation.oracle import OracleSegmenter
 from schemas.labels import PairLabels
 
 FAST_SATR = {"satr": {"steps_per_iteration": 3, "max_iterations": 2}}
@@ -74,6 +77,27 @@ def test_caesar_output_is_well_formed(archive, pairs) -> None:
     stages = [name for name, _ in labels.timings]
     assert stages == ["segment", "describe", "dcrm", "satr", "rls"]
     assert row.source_hash and row.target_hash
+
+
+def test_no_dcrm_scores_labels_the_feature_nn_proposals_with_uniform_weights(archive, pairs) -> None:
+    teacher = build_teacher(None, random_seed=0, small=True)
+    pair = pairs[0]
+    scans = [archive.load(pair.sequence, frame) for frame in (pair.source, pair.target)]
+    source, target = (prepare_cloud(scan.points, teacher, OracleSegmenter()(scan)) for scan in scans)
+    # without SATR the proposals are the teacher's feature NN of both directions, united (the first of each
+    # top-K list: random-init features hold exact ties, which a top-1 search may break otherwise)
+    _, forward = feature_topk(source.features, target.features, 5)
+    _, backward = feature_topk(target.features, source.features, 5)
+    nn_pairs = set(enumerate(forward[:, 0].tolist())) | {(s, t) for t, s in enumerate(backward[:, 0].tolist())}
+    options = ABLATIONS["no DCRM scores"] | {"satr": {"enabled": False}}
+    [plain] = make_labeler("caesar", options).label_batch([PairInput(source, target)])
+    assert plain.status == "ok" and plain.n_proposals == len(nn_pairs)
+    assert np.all(plain.weights == 1) and plain.ar_before == plain.ar_after == 1
+    # with SATR: AR is 1 on every E-step, so the loop stops after one M-step; the weights stay uniform
+    [row] = run(archive, [pair], "caesar", ABLATIONS["no DCRM scores"] | FAST_SATR)
+    labels = row.labels
+    assert labels.status == "ok" and np.all(labels.weights == 1)
+    assert labels.ar_before == labels.ar_after == 1 and labels.satr_iterations == 1
 
 
 def test_a_pair_too_small_to_label_is_a_failed_row(archive, pairs, tmp_path: Path) -> None:
