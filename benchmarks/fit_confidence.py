@@ -49,6 +49,7 @@ if TYPE_CHECKING:
     from pipeline.fcgf import ResUNetBN2C
 
 LABELERS = {"eyoc": {}, "nn": {}, "caesar": {"satr": {"enabled": False}}}  # cheapest first
+MIN_CLASS_ROWS = 5  # a labeler gets its own model with this many rows with tIR >= 50 % and as many below
 
 
 def teacher_kind(spec: str) -> str:
@@ -280,11 +281,31 @@ def report(name: str, score: np.ndarray, tir: np.ndarray, groups: dict[str, np.n
             print(f"  {group} {value}: {summary(score[inside], tir[inside])}")
 
 
-def held_out(x: np.ndarray, y: np.ndarray, fold: np.ndarray) -> np.ndarray:
-    """Each row's prediction by the model fitted on the rows of the other folds."""
+def fit_models(x: np.ndarray, y: np.ndarray, labeler: np.ndarray) -> dict[str, np.ndarray]:
+    """The pooled model (key "") and one per labeler with MIN_CLASS_ROWS rows on each side of tIR 50 %."""
+    models = {"": fit_logistic(x, y)}
+    for name in dict.fromkeys(labeler):
+        inside = labeler == name
+        if name and min(y[inside].sum(), len(y[inside]) - y[inside].sum()) >= MIN_CLASS_ROWS:
+            models[name] = fit_logistic(x[inside], y[inside])
+    return models
+
+
+def predict_models(models: dict[str, np.ndarray], x: np.ndarray, labeler: np.ndarray) -> np.ndarray:
+    """Each row scored by its labeler's model, or by the pooled one where its labeler has none."""
+    scores = np.zeros(len(x))
+    for name in dict.fromkeys(labeler):
+        inside = labeler == name
+        scores[inside] = predict(models.get(name, models[""]), x[inside])
+    return scores
+
+
+def held_out(x: np.ndarray, y: np.ndarray, labeler: np.ndarray, fold: np.ndarray) -> np.ndarray:
+    """Each row's score by the models fitted on the rows of the other folds."""
     predicted = np.zeros(len(y))
     for k in np.unique(fold):
-        predicted[fold == k] = predict(fit_logistic(x[fold != k], y[fold != k]), x[fold == k])
+        models = fit_models(x[fold != k], y[fold != k], labeler[fold != k])
+        predicted[fold == k] = predict_models(models, x[fold == k], labeler[fold == k])
     return predicted
 
 
@@ -317,11 +338,12 @@ def main() -> None:
     tir = np.array([float(r["tir"]) for r in scored])
     y = (tir >= 0.5).astype(float)
     kind = np.array([teacher_kind(r["teacher"]) for r in scored])
+    labeler = np.array([r["labeler"] for r in scored])
     groups = {
         "teacher kind": kind,
         "teacher": np.array([r["teacher"] for r in scored]),
-        "labeler": np.array([r["labeler"] for r in scored]),
-        "labeler / teacher kind": np.array([f"{r['labeler']} / {k}" for r, k in zip(scored, kind, strict=True)]),
+        "labeler": labeler,
+        "labeler / teacher kind": np.array([f"{name} / {k}" for name, k in zip(labeler, kind, strict=True)]),
     }
     print(f"{len(rows)} rows, {len(scored)} labeled ({len(rows) - len(scored)} failed)")
     # the shipped coefficients, recomputed from the components (a row without components has confidence 0)
@@ -331,19 +353,19 @@ def main() -> None:
     report("shipped coefficients", shipped, tir, groups)
     sources = np.unique([int(r["source"]) for r in scored])
     fold = np.array([int(np.searchsorted(sources, int(r["source"]))) % 2 for r in scored])  # alternate sources
-    report("2-fold cross-validated refit (folds of source frames)", held_out(x, y, fold), tir, groups)
+    pooled = held_out(x, y, np.full(len(y), ""), fold)
+    report("one pooled model, 2-fold cross-validated (folds of source frames)", pooled, tir, groups)
     if len(np.unique(kind)) > 1:
-        report("refit leaving one teacher kind out", held_out(x, y, kind), tir, {"teacher kind": kind})
-    per_labeler = np.zeros(len(y))  # one model per labeler, each 2-fold cross-validated as above
-    for name in np.unique(groups["labeler"]):
-        inside = groups["labeler"] == name
-        per_labeler[inside] = held_out(x[inside], y[inside], fold[inside])
-    report("2-fold cross-validated refit, one model per labeler", per_labeler, tir, groups)
+        left_out = held_out(x, y, np.full(len(y), ""), kind)
+        report("one pooled model, fitted leaving one teacher kind out", left_out, tir, {"teacher kind": kind})
+    # not shipped: a model per labeler (it leans on consensus, which is much lower on real scans' many proposals)
+    report("a model per labeler, 2-fold cross-validated", held_out(x, y, labeler, fold), tir, groups)
     for name, column in zip(CONFIDENCE_COMPONENTS, x.T, strict=True):
         print(f"  component {name}: AUROC {auroc(column, y):.3f}, Spearman {spearmanr(column, tir).statistic:.3f}")
-    w = fit_logistic(x, y)
-    print(f"fit on all rows: COEFFICIENTS = {tuple(round(float(v), 3) for v in w[:-1])}, INTERCEPT = {w[-1]:.3f}")
-    report("fit on all rows (in sample)", predict(w, x), tir, {})
+    for name, w in fit_models(x, y, labeler).items():
+        coefficients = tuple(round(float(v), 3) for v in w[:-1])
+        print(f"fit on all rows of {name or 'all labelers'}: COEFFICIENTS = {coefficients}, INTERCEPT = {w[-1]:.3f}")
+    report("pooled fit on all rows (in sample)", predict(fit_logistic(x, y), x), tir, {"labeler": labeler})
 
 
 if __name__ == "__main__":

@@ -14,7 +14,8 @@ A labeler without a pose (the feature NN) gets the pose, IC and margin from SC2-
 The confidence is a logistic model of the components, fitted on the synthetic archive by
 ``benchmarks/fit_confidence.py`` (its docstring describes the data) for the event "tIR >= 50 %": ``COEFFICIENTS``
 and ``INTERCEPT`` below are its output. A pair whose confidence cannot be computed (too few labels, no finite
-pose, degenerate geometry) gets 0 and a reason in its error column.
+pose, degenerate geometry) gets 0 and a reason in its error column. There is no pose-prior component: no archive
+here has a pose stream apart from the poses it is evaluated against (the README's section on the confidence).
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ MAX_POSELESS_LABELS = 2000  # labels SC2-PCR sees for a labeler without a pose (
 # logistic-regression weights for tIR >= 50 %, in CONFIDENCE_COMPONENTS order, as benchmarks/fit_confidence.py
 # fitted them (non-negative) on 225 synthetic pairs (3 labelers x 3 random teachers x 25 pairs, I = 1 .. 30):
 # only ``fit`` kept a positive weight (at equal fit, more consensus or support did not mean better labels there);
-# the other components are stored for inspection. 2-fold cross-validated AUROC 0.92.
+# the other components are stored for inspection. 2-fold cross-validated AUROC 0.92. Kept after 150 rows with a
+# weak and a loop-trained teacher were added (AUROC 0.90 over all 375): the refit on all is fit-only too (15.45, -9.92),
+# so it ranks pairs the same way.
 COEFFICIENTS = (18.917, 0.0, 0.0, 0.0)
 INTERCEPT = -12.031
 
