@@ -97,16 +97,16 @@ def demo(
     val_frames: Annotated[int, typer.Option(min=30, help="frames of the validation sequence")] = 80,
     test_frames: Annotated[int, typer.Option(min=60, help="frames of the test sequence")] = 160,
     seg_scans: Annotated[int, typer.Option(min=2, help="labelled training scans the segmenter learns from")] = 40,
-    epochs: Annotated[int, typer.Option(min=1, help="teacher-student epochs")] = 3,
-    i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch")] = 3,
+    epochs: Annotated[int, typer.Option(min=1, help="teacher-student epochs")] = 4,
+    i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch")] = 4,
     pairs_per_epoch: Annotated[int, typer.Option(min=1, help="training pairs labeled per epoch")] = 16,
     passes: Annotated[int, typer.Option(min=1, help="student passes over each labeled epoch")] = 3,
     max_yaw_deg: Annotated[float, typer.Option(min=0.0, max=180.0, help="the student's source yaw (degrees)")] = 0.4,
     labeler: Annotated[str, typer.Option(help="caesar, eyoc or nn")] = "caesar",
     eval_pairs_per_bin: Annotated[int, typer.Option(min=1, help="test pairs per distance bin")] = 8,
     max_iterations: Annotated[
-        int, typer.Option(min=1, help="RANSAC iterations (the protocol's: 4,000,000)")
-    ] = 1_000_000,
+        int, typer.Option(min=1, help="RANSAC iterations (the protocol's: 4,000,000; 200k fits the demo's budget)")
+    ] = 200_000,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """The main job end to end: synthetic archive, segmenter, service, unsupervised loop, evaluation, plots."""
