@@ -92,6 +92,9 @@ def run_contract(url: str, max_examples: int) -> ContractRun:
     config = schemathesis.Config.from_dict(
         {
             "seed": SEED,
+            # Hypothesis gives up on an operation when it filters out too many of its generated path values (the
+            # stats route's name and epoch, in one fresh-clone run): a fact about the generator, not the API
+            "suppress-health-check": ["filter_too_much"],
             "headers": AUTH,
             "checks": {"enabled": True},
             "generation": {"max-examples": max_examples, "mode": "all", "database": "none"},
