@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-# the demo's CPU budget for CAESAR's SC2-PCR (service.cli_demo)
-CAESAR_OPTIONS: dict[str, Any] = {"rls": {"sc2": {"max_correspondences": 4000}}}
+from pipeline.labeler.caesar import ABLATIONS
+from service.cli_demo import DEMO_CAESAR_OPTIONS
 
 
 @dataclass(frozen=True)
@@ -48,15 +48,16 @@ class Row:
 
 
 def with_caesar(overrides: dict[str, Any]) -> dict[str, Any]:
-    return CAESAR_OPTIONS | overrides
+    """The demo's CAESAR options (its SC2-PCR budget) with a row's top-level overrides."""
+    return DEMO_CAESAR_OPTIONS | overrides
 
 
 ROWS: dict[str, Row] = {
     "CAESAR": Row("caesar", with_caesar({})),
     "EYOC": Row("eyoc", spd=False),
     "EYOC-style + SPD": Row("eyoc"),
-    "w/o SATR": Row("caesar", with_caesar({"satr": {"enabled": False}})),
-    "w/o DCRM": Row("caesar", with_caesar({"use_dcrm": False})),
+    "w/o SATR": Row("caesar", with_caesar(ABLATIONS["w/o SATR"])),
+    "w/o DCRM": Row("caesar", with_caesar(ABLATIONS["w/o DCRM"])),
     "CAESAR seed+1": Row("caesar", with_caesar({}), seed_offset=1),
     "EYOC seed+1": Row("eyoc", spd=False, seed_offset=1),
     "CAESAR overlapped": Row("caesar", with_caesar({}), overlap=True),

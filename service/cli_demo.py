@@ -21,6 +21,8 @@ from typing import Annotated
 import typer
 
 DEMO_TOKEN_BYTES = 24
+# CPU budget: SC2-PCR on at most 4000 proposals (the KITTI config's 8000 costs ~3x more per pair)
+DEMO_CAESAR_OPTIONS = {"rls": {"sc2": {"max_correspondences": 4000}}}
 
 
 def register(app: typer.Typer) -> None:
@@ -151,8 +153,7 @@ def demo(
         teacher=TeacherSpec(version="set-per-epoch"),
         segmenter=SegmenterSpec(name="unet", checkpoint=str(seg_checkpoint)),
         labeler=labeler,
-        # CPU budget: SC2-PCR on at most 4000 proposals (the KITTI config's 8000 costs ~3x more per pair)
-        labeler_options={"rls": {"sc2": {"max_correspondences": 4000}}} if labeler == "caesar" else {},
+        labeler_options=DEMO_CAESAR_OPTIONS if labeler == "caesar" else {},
         store=str(run / "store"),
         cache=str(run / "cache"),  # F_sem and saliency per scan: every epoch's job and the student's SPD share it
         shard_size=4,
