@@ -4,7 +4,7 @@ The stages, each a function of tensors on any device (the device of the inputs):
 
 1. ``compatibility``: C_ij = | ||p_i - p_j|| - ||q_i - q_j|| |, SC = clamp(1 - C^2 / d^2, 0), hard = C < d,
    hard_tight = C < d / 2 (dense N x N), and the source pairs within the NMS radius, all from one pass of
-   distances in cache-sized row blocks.
+   distances (a fused numba kernel on the CPU, cache-sized torch row blocks elsewhere).
 2. ``pick_seeds``: the leading eigenvector of SC by power iteration, then non-maximum suppression among
    those source pairs; the ``seed_ratio * N`` best are seeds.
 3. ``second_order_compatibility``: SC2 = (hard_tight[seeds] @ hard_tight) * hard[seeds], the seeds' rows only,
@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.labeler.compat_kernel import compatibility_cpu
 from pipeline.labeler.knn import feature_topk, mutual_mask
 from pipeline.registration import Features, RansacConfig, RegistrationResult
 
@@ -130,17 +131,25 @@ def _distances(a: torch.Tensor, b_t: torch.Tensor, out: torch.Tensor, scratch: t
 
 
 def compatibility(
-    src: torch.Tensor, tgt: torch.Tensor, d: float, near_radius_m: float = 0.0, block_rows: int | None = None
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    d: float,
+    near_radius_m: float = 0.0,
+    block_rows: int | None = None,
+    fused: bool | None = None,
 ) -> Compatibility:
     """SC, hard and hard_tight of correspondences src[i] <-> tgt[i], (N, 3) each, and the source pairs closer
     than ``near_radius_m`` (the seeds' NMS neighbourhoods, taken from the same source distances).
 
-    Float32 on centred coordinates, in blocks of ``block_rows`` rows (default: about 2 M entries per block):
-    each block's distances and length differences are computed once and serve all four outputs.
+    Float32 on centred coordinates. ``fused`` (default: on the CPU) is one numba pass over the pairs
+    (``compat_kernel``); otherwise torch in blocks of ``block_rows`` rows (default: about 2 M entries per
+    block), each block's distances and length differences computed once for all four outputs.
     """
     src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
     tgt32 = (tgt - tgt.mean(dim=0)).float()
     n, device = len(src32), src.device
+    if fused if fused is not None else device.type == "cpu":
+        return Compatibility(*compatibility_cpu(src32, tgt32, d, near_radius_m))
     src_t, tgt_t = src32.T.contiguous(), tgt32.T.contiguous()
     sc = torch.empty((n, n), dtype=torch.float32, device=device)
     hard = torch.empty((n, n), dtype=torch.bool, device=device)

@@ -119,12 +119,13 @@ def _numpy_cross(src, tgt):
     return np.abs(ds - dt), ds
 
 
-def test_compatibility_matches_numpy():
+@pytest.mark.parametrize("fused", [True, False], ids=["numba", "torch-blocks"])
+def test_compatibility_matches_numpy(fused):
     rng = np.random.default_rng(3)
     src, tgt, _, _ = _planted(rng, 90, 0.5, noise_m=0.1)
     d = 0.6
     cross, _ = _numpy_cross(src, tgt)
-    compat = compatibility(*_as_torch(src, tgt), d, block_rows=32)  # several blocks
+    compat = compatibility(*_as_torch(src, tgt), d, block_rows=32, fused=fused)  # several torch blocks
     # float32 lengths of ~60 m carry ~5e-6 m of rounding, ~2e-5 in SC
     np.testing.assert_allclose(compat.sc.numpy(), np.clip(1 - cross**2 / d**2, 0, None), atol=1e-4)
     clear = np.abs(cross - d) > 1e-4
@@ -132,6 +133,25 @@ def test_compatibility_matches_numpy():
     np.testing.assert_array_equal(compat.hard.numpy()[clear], (cross < d)[clear])
     np.testing.assert_array_equal(compat.hard_tight.numpy()[clear_tight], (cross < d / 2)[clear_tight])
     assert 0.2 < compat.hard.numpy().mean() < 0.9  # the case is not trivial
+
+
+def test_the_fused_kernel_agrees_with_the_torch_blocks_on_a_real_scan(koide):
+    """Both paths at 3000 correspondences of real voxels (distances up to ~100 m): SC to float32 rounding, the
+    masks equal except within that rounding of a threshold, the NMS pairs (row-major order) equal."""
+    source, _, _ = koide
+    rng = np.random.default_rng(12)
+    voxels = source[voxel_downsample_indices(source, 0.3)]
+    src, tgt, _, _ = _planted(rng, 3000, 0.8, noise_m=0.1, points=voxels)
+    src[1::7] = src[::7][: len(src[1::7])] + 0.01  # close source pairs for the NMS lists
+    p, q = _as_torch(src.astype(np.float32), tgt.astype(np.float32))
+    fused, blocks = compatibility(p, q, 0.6, 0.1, fused=True), compatibility(p, q, 0.6, 0.1, fused=False)
+    np.testing.assert_allclose(fused.sc.numpy(), blocks.sc.numpy(), atol=1e-4, rtol=0)
+    cross, _ = _numpy_cross(src, tgt)
+    for mine, theirs, threshold in ((fused.hard, blocks.hard, 0.6), (fused.hard_tight, blocks.hard_tight, 0.3)):
+        differ = (mine != theirs).numpy()
+        assert differ.sum() <= 1e-5 * differ.size and np.all(np.abs(cross[differ] - threshold) < 1e-4)
+    assert len(fused.source_near) > 400
+    np.testing.assert_array_equal(fused.source_near.numpy(), blocks.source_near.numpy())
 
 
 def test_second_order_compatibility_matches_numpy():
@@ -173,7 +193,8 @@ def test_leading_eigenvector_matches_eigh():
     np.testing.assert_allclose(leading_eigenvector(sc.double(), 200).numpy(), reference, atol=1e-6)
 
 
-def test_pick_seeds_matches_a_numpy_nms():
+@pytest.mark.parametrize("fused", [True, False], ids=["numba", "torch-blocks"])
+def test_pick_seeds_matches_a_numpy_nms(fused):
     rng = np.random.default_rng(6)
     src = rng.uniform(0, 10, size=(120, 3))
     scores = rng.random(120)
@@ -182,7 +203,7 @@ def test_pick_seeds_matches_a_numpy_nms():
     is_max = np.all((scores[:, None] >= scores[None, :]) | (dist >= radius), axis=1)
     expected = np.argsort(-(scores * is_max), kind="stable")[:40]
     # the NMS neighbours come from the compatibility pass over the source distances, block by block
-    near = compatibility(*_as_torch(src, src + 1.0), 0.6, near_radius_m=radius, block_rows=50).source_near
+    near = compatibility(*_as_torch(src, src + 1.0), 0.6, near_radius_m=radius, block_rows=50, fused=fused).source_near
     pairs = {tuple(pair) for pair in near.tolist()}
     assert pairs == {(i, j) for i, j in zip(*np.nonzero(dist < radius), strict=True) if i != j}
     seeds = pick_seeds(torch.from_numpy(scores), near, 40)
