@@ -8,8 +8,9 @@ protocol: N random keypoints per cloud, feature nearest neighbours source -> tar
 (``--ransac-iterations`` at most; the protocol's 4,000,000 with confidence 0.999 early stop).
 
 "core" is ``sc2pcr`` alone on the N correspondences (no matching); "today" is the implementation before the
-int8 / shared-distance rewrite, kept below as ``reference_sc2pcr`` (dense cdist blocks, a float32 SC2 product,
-a second distance pass for NMS, local compatibilities recomputed). Both run alternately in one process, so a
+int8 / shared-distance rewrite and the numba kernels, kept below as ``reference_sc2pcr`` (dense cdist blocks, a
+float32 SC2 product, a second distance pass for NMS, local compatibilities recomputed, inliers counted on the
+(H, N) consensus mask). Both run alternately in one process, so a
 loaded machine slows both alike; "today/core" is the ratio of their medians and "max |dT|" the largest
 difference between their poses' entries.
 
@@ -44,10 +45,11 @@ from pipeline.labeler.sc2pcr import (
     Sc2PcrEstimatorConfig,
     Sc2PcrResult,
     _subsample,
-    best_hypothesis,
     check_correspondences,
+    consensus,
     leading_eigenvector,
     match_features,
+    refine,
     sc2pcr,
     weighted_svd,
 )
@@ -138,10 +140,20 @@ def reference_generate_hypotheses(src, tgt, config: Sc2PcrConfig, weights=None, 
     return Hypotheses(T_target_source=T, seed_rows=used[seeds], used_rows=used)
 
 
+def reference_best_hypothesis(hypotheses: Hypotheses, src, tgt, config: Sc2PcrConfig, weights) -> Sc2PcrResult:
+    """Today's last step: inliers counted on the (H, N) consensus mask, then the library's refinement."""
+    counts = consensus(hypotheses, src, tgt, config.inlier_threshold_m).sum(dim=1)
+    best = int(torch.argmax(counts))
+    T = refine(hypotheses.T_target_source[best], src, tgt, config.refine_threshold_m, config.refine_iterations, weights)
+    mask = consensus(T, src, tgt, config.inlier_threshold_m)[0]
+    return Sc2PcrResult(T, mask, int(mask.sum()), best, hypotheses)
+
+
 def reference_sc2pcr(src, tgt, config: Sc2PcrConfig | None = None, weights=None, generator=None) -> Sc2PcrResult:
-    """Today's ``sc2pcr``: the library's consensus and refinement on the reference hypotheses."""
+    """Today's ``sc2pcr``: the reference hypotheses and last step."""
     cfg = config or Sc2PcrConfig()
-    return best_hypothesis(reference_generate_hypotheses(src, tgt, cfg, weights, generator), src, tgt, cfg, weights)
+    hypotheses = reference_generate_hypotheses(src, tgt, cfg, weights, generator)
+    return reference_best_hypothesis(hypotheses, src, tgt, cfg, weights)
 
 
 def make_pair(folder: Path, seed: int) -> None:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from pipeline.labeler.rls import hypothesis_margin
-from pipeline.labeler.sc2pcr import DegenerateCorrespondences, Sc2PcrConfig, consensus, generate_hypotheses
+from pipeline.labeler.sc2pcr import DegenerateCorrespondences, Sc2PcrConfig, generate_hypotheses, inlier_counts
 from schemas.labels import CONFIDENCE_COMPONENTS, PairLabels
 
 FIT_RADIUS_M = 0.3
@@ -95,7 +95,7 @@ def _pose_of_labels(src: np.ndarray, tgt: np.ndarray, weights: np.ndarray) -> tu
     p, q = torch.from_numpy(src[keep]), torch.from_numpy(tgt[keep])
     config = Sc2PcrConfig()
     hypotheses = generate_hypotheses(p, q, config)
-    counts = consensus(hypotheses, p, q, config.inlier_threshold_m).sum(dim=1)
+    counts, _ = inlier_counts(hypotheses, p, q, config.inlier_threshold_m)
     best = int(torch.argmax(counts))
     margin = hypothesis_margin(hypotheses.T_target_source, counts, best)
     return hypotheses.T_target_source[best].numpy(), int(counts[best]), margin

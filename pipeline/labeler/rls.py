@@ -25,8 +25,8 @@ from scipy.spatial import cKDTree
 from pipeline.labeler.sc2pcr import (
     DegenerateCorrespondences,
     Sc2PcrConfig,
-    consensus,
     generate_hypotheses,
+    inlier_counts,
     refine,
     top_rows,
 )
@@ -93,10 +93,10 @@ def reliable_label_selection(
     # 1. hypotheses from the proposals (the best-scored ones when there are more than SC2-PCR takes)
     hypotheses = generate_hypotheses(src, tgt, sc2, weights=scores, generator=gen)
     # 2. weighted inlier count over all proposals; k* the first of the maxima
-    inliers = consensus(hypotheses, src, tgt, sc2.inlier_threshold_m)  # (H, N)
-    ic = inliers.sum(dim=1).double()
+    counts, score_sums = inlier_counts(hypotheses, src, tgt, sc2.inlier_threshold_m, scores)  # (H,), (H,)
+    ic = counts.double()
     if config.weighted_ic:
-        mean_c = (inliers.double() @ scores.double()) / ic.clamp(min=1)
+        mean_c = score_sums / ic.clamp(min=1)
         selection = ic * mean_c
     else:
         selection = ic

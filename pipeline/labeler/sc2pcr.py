@@ -30,12 +30,14 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from pipeline.labeler.compat_kernel import compatibility_cpu
 from pipeline.labeler.knn import feature_topk, mutual_mask
+from pipeline.labeler.sc2pcr_cpu import compatibility_cpu, consensus_counts_cpu, second_order_sparse_cpu
 from pipeline.registration import Features, RansacConfig, RegistrationResult
 
 _BLOCK_ELEMENTS = 1 << 21  # float32 entries per block of the N x N first-order work (8 MB)
 _MATCH_CHUNK = 1024  # query rows per float64 similarity block: 1024 x 8000 is 66 MB
+_SPARSE_BELOW = 0.25  # share of hard entries below which bit-packed SC2 beats the int8 product (measured, 1 thread)
+_DENSITY_SAMPLE_ROWS = 128  # seed rows that estimate that share
 
 
 class DegenerateCorrespondences(ValueError):
@@ -142,7 +144,7 @@ def compatibility(
     than ``near_radius_m`` (the seeds' NMS neighbourhoods, taken from the same source distances).
 
     Float32 on centred coordinates. ``fused`` (default: on the CPU) is one numba pass over the pairs
-    (``compat_kernel``); otherwise torch in blocks of ``block_rows`` rows (default: about 2 M entries per
+    (``sc2pcr_cpu``); otherwise torch in blocks of ``block_rows`` rows (default: about 2 M entries per
     block), each block's distances and length differences computed once for all four outputs.
     """
     src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
@@ -216,12 +218,19 @@ def common_neighbours(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def second_order_compatibility(
-    hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor, chunk: int = 1024
+    hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor, chunk: int = 1024, sparse: bool | None = None
 ) -> torch.Tensor:
     """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows]: (S, N) float32 common tight neighbours.
 
-    hard, hard_tight (N, N) bool; only the S requested rows are computed, ``chunk`` at a time.
+    hard, hard_tight (N, N) bool; only the S requested rows are computed. ``sparse`` (default: on the CPU when
+    under a quarter of hard[rows] is set, as with mostly-outlier correspondences) counts bit-packed rows only
+    where hard is set; otherwise the dense exact product, ``chunk`` rows at a time. Both give the same counts.
     """
+    if sparse is None:
+        sample = hard[rows[:_DENSITY_SAMPLE_ROWS]]
+        sparse = hard.device.type == "cpu" and int(torch.count_nonzero(sample)) < _SPARSE_BELOW * sample.numel()
+    if sparse:
+        return second_order_sparse_cpu(hard, hard_tight, rows)
     out = torch.empty((len(rows), hard.shape[1]), dtype=torch.float32, device=hard.device)
     tight = hard_tight.contiguous()
     for first in range(0, len(rows), chunk):
@@ -409,11 +418,29 @@ def sc2pcr(
     return best_hypothesis(generate_hypotheses(src, tgt, cfg, weights, generator), src, tgt, cfg, weights)
 
 
+def inlier_counts(
+    hypotheses: Hypotheses | torch.Tensor,
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    threshold_m: float,
+    weights: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(H,) int64 inliers per hypothesis (as ``consensus(...).sum(1)``) and (H,) float64 sums of the inliers'
+    ``weights`` (N,) (ones when None), without the (H, N) mask on the CPU (``sc2pcr_cpu``)."""
+    T = hypotheses.T_target_source if isinstance(hypotheses, Hypotheses) else hypotheses
+    T = T[None] if T.ndim == 2 else T
+    w = torch.ones(len(src), dtype=torch.float64, device=src.device) if weights is None else weights.double()
+    if src.device.type == "cpu":
+        return consensus_counts_cpu(T, src, tgt, threshold_m, w)
+    mask = consensus(T, src, tgt, threshold_m)
+    return mask.sum(dim=1), mask.double() @ w
+
+
 def best_hypothesis(
     hypotheses: Hypotheses, src: torch.Tensor, tgt: torch.Tensor, config: Sc2PcrConfig, weights: torch.Tensor | None
 ) -> Sc2PcrResult:
     """SC2-PCR's last step: the hypothesis with most inliers among src[i] <-> tgt[i] (N, 3), refined."""
-    counts = consensus(hypotheses, src, tgt, config.inlier_threshold_m).sum(dim=1)
+    counts, _ = inlier_counts(hypotheses, src, tgt, config.inlier_threshold_m)
     best = int(torch.argmax(counts))  # first of the tied maxima
     T = refine(hypotheses.T_target_source[best], src, tgt, config.refine_threshold_m, config.refine_iterations, weights)
     mask = consensus(T, src, tgt, config.inlier_threshold_m)[0]

@@ -22,6 +22,7 @@ from pipeline.labeler.sc2pcr import (
     compatibility,
     consensus,
     generate_hypotheses,
+    inlier_counts,
     leading_eigenvector,
     match_features,
     pick_seeds,
@@ -154,7 +155,8 @@ def test_the_fused_kernel_agrees_with_the_torch_blocks_on_a_real_scan(koide):
     np.testing.assert_array_equal(fused.source_near.numpy(), blocks.source_near.numpy())
 
 
-def test_second_order_compatibility_matches_numpy():
+@pytest.mark.parametrize("sparse", [True, False], ids=["bit-packed", "int8"])
+def test_second_order_compatibility_matches_numpy(sparse):
     rng = np.random.default_rng(4)
     src, tgt, _, _ = _planted(rng, 70, 0.6, noise_m=0.1)
     compat = compatibility(*_as_torch(src, tgt), 0.6)
@@ -162,12 +164,13 @@ def test_second_order_compatibility_matches_numpy():
     hard, tight = compat.hard.numpy().astype(np.float64), compat.hard_tight.numpy().astype(np.float64)
     expected = (tight[rows.numpy()] @ tight) * hard[rows.numpy()]
     np.testing.assert_array_equal(
-        second_order_compatibility(compat.hard, compat.hard_tight, rows, chunk=2).numpy(), expected
+        second_order_compatibility(compat.hard, compat.hard_tight, rows, chunk=2, sparse=sparse).numpy(), expected
     )
-    assert expected.max() > 5
+    assert expected.max() > 5  # 70 rows: two 64-bit words per packed row, the second one partly padding
 
 
-def test_the_int8_counts_are_exact_beyond_the_int8_range():
+@pytest.mark.parametrize("sparse", [True, False], ids=["bit-packed", "int8"])
+def test_the_counts_are_exact_beyond_the_int8_range(sparse):
     # a 700-row inlier block: the tight neighbours of the inliers number ~500, common counts far above 127 / 255
     rng = np.random.default_rng(10)
     src, tgt, _, _ = _planted(rng, 700, 0.3, noise_m=0.02)
@@ -176,7 +179,7 @@ def test_the_int8_counts_are_exact_beyond_the_int8_range():
     tight = compat.hard_tight.numpy().astype(np.float64)
     expected = (tight[rows.numpy()] @ tight) * compat.hard.numpy()[rows.numpy()]
     assert expected.max() > 300
-    got = second_order_compatibility(compat.hard, compat.hard_tight, rows, chunk=64)
+    got = second_order_compatibility(compat.hard, compat.hard_tight, rows, chunk=64, sparse=sparse)
     assert got.dtype == torch.float32
     np.testing.assert_array_equal(got.numpy(), expected)
     counts = common_neighbours(compat.hard_tight[rows], compat.hard_tight)
@@ -219,6 +222,37 @@ def test_consensus_matches_numpy_residuals():
     residual = np.linalg.norm(np.einsum("hij,nj->hni", Ts[:, :3, :3], src) + Ts[:, None, :3, 3] - tgt, axis=2)
     clear = np.abs(residual - 0.6) > 1e-6
     np.testing.assert_array_equal(mask[clear], (residual < 0.6)[clear])
+
+
+def test_the_default_sc2_path_follows_the_share_of_hard_entries():
+    """Mostly-outlier correspondences (few hard entries) take the bit-packed path, inlier-rich ones the int8
+    product; both give the dense counts."""
+    rng = np.random.default_rng(13)
+    for outlier_ratio in (0.95, 0.1):
+        src, tgt, _, _ = _planted(rng, 400, outlier_ratio, noise_m=0.05)
+        compat = compatibility(*_as_torch(src, tgt), 0.6)
+        rows = torch.arange(0, 400, 5)
+        tight = compat.hard_tight.numpy().astype(np.float64)
+        expected = (tight[rows.numpy()] @ tight) * compat.hard.numpy()[rows.numpy()]
+        share = float(compat.hard[rows].float().mean())
+        assert (share < 0.25) == (outlier_ratio > 0.5)
+        got = second_order_compatibility(compat.hard, compat.hard_tight, rows)
+        np.testing.assert_array_equal(got.numpy(), expected)
+
+
+def test_inlier_counts_match_the_consensus_masks():
+    rng = np.random.default_rng(14)
+    src, tgt, T, _ = _planted(rng, 500, 0.5, noise_m=0.3)
+    Ts = torch.from_numpy(np.stack([T, random_rigid(rng), np.eye(4), T]))
+    p, q = _as_torch(src, tgt)
+    weights = torch.from_numpy(rng.random(500))
+    mask = consensus(Ts, p, q, 0.6)
+    counts, sums = inlier_counts(Ts, p, q, 0.6, weights)
+    assert counts.dtype == torch.int64 and sums.dtype == torch.float64
+    np.testing.assert_array_equal(counts.numpy(), mask.sum(dim=1).numpy())
+    np.testing.assert_allclose(sums.numpy(), (mask.double() @ weights).numpy(), rtol=1e-12)
+    assert 100 < counts[0] < 500 and counts[0] == counts[3]
+    np.testing.assert_array_equal(inlier_counts(Ts[0], p, q, 0.6)[1].numpy(), counts[:1].double().numpy())
 
 
 def test_hypotheses_and_poses_are_todays(today, koide):

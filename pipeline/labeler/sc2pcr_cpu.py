@@ -1,0 +1,162 @@
+"""SC2-PCR's heavy CPU stages as numba kernels; ``sc2pcr`` calls them for CPU tensors, torch elsewhere.
+
+- ``compatibility_cpu``: the first-order compatibility as one fused pass over the N x N pairs. The torch path
+  makes about twenty passes over each block (distances coordinate by coordinate, the length difference, the
+  outputs); here each pair (i, j) is computed once, branch-free over contiguous x / y / z rows (so that it
+  vectorises), with the same float32 arithmetic (no fused multiply-add, no fast math). Both paths agree to float32
+  rounding of the distances (a few ulp; an entry within that of a threshold may fall on the other side).
+- ``second_order_sparse_cpu``: SC2 = popcount(tight_r AND tight_j) on bit-packed rows, only where hard[r, j];
+  exact integer counts like the dense int8 product, and cheaper below about a quarter of hard entries.
+- ``consensus_counts_cpu``: inliers per hypothesis from the residuals themselves (float64), one pass.
+
+Threads: at most torch's, so that a process pinned to one thread stays on one.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+_MAX_THREADS = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+
+
+@njit(parallel=True, cache=True)
+def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count):
+    """sc, hard, tight (N, N) and near_count (N,) of float32 source / target coordinates (N,) each, in place."""
+    n = sx.shape[0]
+    d32, half, radius = np.float32(d), np.float32(d / 2), np.float32(near_radius)
+    scale, one, zero = np.float32(-1.0 / (d * d)), np.float32(1.0), np.float32(0.0)
+    for i in prange(n):
+        count = 0
+        px, py, pz, qx, qy, qz = sx[i], sy[i], sz[i], tx[i], ty[i], tz[i]
+        for j in range(n):  # branch-free over contiguous coordinates, so that it vectorises
+            a, b, c = px - sx[j], py - sy[j], pz - sz[j]
+            source_length = np.sqrt(a * a + b * b + c * c)
+            a, b, c = qx - tx[j], qy - ty[j], qz - tz[j]
+            difference = abs(source_length - np.sqrt(a * a + b * b + c * c))
+            hard[i, j] = difference < d32
+            tight[i, j] = difference < half
+            sc[i, j] = max(one + scale * difference * difference, zero)
+            count += source_length < radius
+        near_count[i] = count - (radius > zero)  # row i itself is within any positive radius
+
+
+@njit(parallel=True, cache=True)
+def _near_pairs(sx, sy, sz, near_radius, near_count, offsets, out):
+    """out[offsets[i] : offsets[i] + near_count[i]] = (i, j) for the j != i within near_radius of row i."""
+    n = sx.shape[0]
+    radius = np.float32(near_radius)
+    for i in prange(n):
+        if near_count[i] == 0:
+            continue
+        k = offsets[i]
+        for j in range(n):
+            a, b, c = sx[i] - sx[j], sy[i] - sy[j], sz[i] - sz[j]
+            if j != i and np.sqrt(a * a + b * b + c * c) < radius:
+                out[k, 0] = i
+                out[k, 1] = j
+                k += 1
+
+
+@njit(inline="always")
+def _popcount(word: np.uint64) -> np.uint64:
+    """Set bits of a 64-bit word (the SWAR form, which LLVM turns into the popcnt instruction)."""
+    word = word - ((word >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    word = (word & np.uint64(0x3333333333333333)) + ((word >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    word = (word + (word >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (word * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@njit(parallel=True, cache=True)
+def _second_order_sparse(hard, packed, rows, out):
+    """out[s, j] = popcount(packed[rows[s]] & packed[j]) where hard[rows[s], j], else 0; out (S, N) float32."""
+    n, words = hard.shape[1], packed.shape[1]
+    for s in prange(rows.shape[0]):
+        r = rows[s]
+        for j in range(n):
+            count = np.uint64(0)
+            if hard[r, j]:
+                for w in range(words):
+                    count += _popcount(packed[r, w] & packed[j, w])
+            out[s, j] = np.float32(count)
+
+
+@njit(parallel=True, cache=True)
+def _consensus_counts(T, px, py, pz, qx, qy, qz, threshold_sq, weights, counts, weighted):
+    """counts[h] = #{i : ||R_h p_i + t_h - q_i||^2 < threshold_sq}, weighted[h] = the sum of their weights[i],
+    for T (H, 4, 4) float64 and coordinates (N,) float64."""
+    n = px.shape[0]
+    for h in prange(T.shape[0]):
+        r00, r01, r02, t0 = T[h, 0, 0], T[h, 0, 1], T[h, 0, 2], T[h, 0, 3]
+        r10, r11, r12, t1 = T[h, 1, 0], T[h, 1, 1], T[h, 1, 2], T[h, 1, 3]
+        r20, r21, r22, t2 = T[h, 2, 0], T[h, 2, 1], T[h, 2, 2], T[h, 2, 3]
+        count, total = 0, 0.0
+        for i in range(n):
+            x = r00 * px[i] + r01 * py[i] + r02 * pz[i] + t0 - qx[i]
+            y = r10 * px[i] + r11 * py[i] + r12 * pz[i] + t1 - qy[i]
+            z = r20 * px[i] + r21 * py[i] + r22 * pz[i] + t2 - qz[i]
+            inlier = x * x + y * y + z * z < threshold_sq
+            count += inlier
+            total += weights[i] * inlier
+        counts[h] = count
+        weighted[h] = total
+
+
+def _use_torch_threads() -> None:
+    numba.set_num_threads(max(1, min(torch.get_num_threads(), _MAX_THREADS)))
+
+
+def _axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The x, y, z columns of points (N, 3) as contiguous rows (so that the kernels' loads vectorise)."""
+    x, y, z = (np.ascontiguousarray(axis) for axis in points.T)
+    return x, y, z
+
+
+def second_order_sparse_cpu(hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows], (S, N) float32, of CPU bool (N, N) matrices."""
+    tight = hard_tight.numpy()
+    bits = np.packbits(tight, axis=1, bitorder="little")  # (N, ceil(N / 8)) uint8, zero-padded
+    words = np.zeros((len(tight), -(-bits.shape[1] // 8) * 8), dtype=np.uint8)
+    words[:, : bits.shape[1]] = bits
+    out = np.empty((len(rows), hard.shape[1]), dtype=np.float32)
+    _use_torch_threads()
+    _second_order_sparse(hard.numpy(), words.view(np.uint64), rows.numpy(), out)
+    return torch.from_numpy(out)
+
+
+def consensus_counts_cpu(
+    T_target_source: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, threshold_m: float, weights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(H,) int64 inlier counts of T (H, 4, 4) on CPU correspondences src[i] <-> tgt[i] (N, 3), and (H,) float64
+    sums of the inliers' ``weights`` (N,); residuals in float64."""
+    counts = np.empty(len(T_target_source), dtype=np.int64)
+    weighted = np.empty(len(T_target_source), dtype=np.float64)
+    (px, py, pz), (qx, qy, qz) = _axes(src.double().numpy()), _axes(tgt.double().numpy())
+    T, w = T_target_source.double().contiguous().numpy(), weights.double().contiguous().numpy()
+    _use_torch_threads()
+    _consensus_counts(T, px, py, pz, qx, qy, qz, float(threshold_m) ** 2, w, counts, weighted)
+    return torch.from_numpy(counts), torch.from_numpy(weighted)
+
+
+def compatibility_cpu(
+    src32: torch.Tensor, tgt32: torch.Tensor, d: float, near_radius_m: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(sc (N, N) float32, hard (N, N) bool, hard_tight (N, N) bool, source_near (E, 2) int64) of centred
+    float32 CPU coordinates src32, tgt32 (N, 3); source_near lists (i, j), i != j, in row-major order.
+    """
+    sx, sy, sz = _axes(src32.numpy())
+    tx, ty, tz = _axes(tgt32.numpy())
+    n = len(src32)
+    sc = np.empty((n, n), dtype=np.float32)
+    hard = np.empty((n, n), dtype=np.bool_)
+    tight = np.empty((n, n), dtype=np.bool_)
+    near_count = np.zeros(n, dtype=np.int64)
+    _use_torch_threads()
+    _fill(sx, sy, sz, tx, ty, tz, float(d), float(near_radius_m), sc, hard, tight, near_count)
+    offsets = np.concatenate([[0], np.cumsum(near_count)[:-1]]).astype(np.int64)
+    near = np.empty((int(near_count.sum()), 2), dtype=np.int64)
+    if len(near):
+        _near_pairs(sx, sy, sz, float(near_radius_m), near_count, offsets, near)
+    return torch.from_numpy(sc), torch.from_numpy(hard), torch.from_numpy(tight), torch.from_numpy(near)
