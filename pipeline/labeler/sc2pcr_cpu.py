@@ -20,6 +20,8 @@ import torch
 from numba import njit, prange
 
 _MAX_THREADS = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+# OpenMP first (libgomp, as torch): numba would try an older system TBB first and warn that it is disabled
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore[attr-defined]
 
 
 @njit(parallel=True, cache=True)
