@@ -9,10 +9,13 @@
   exact integer counts like the dense int8 product, and cheaper below about a quarter of hard entries.
 - ``consensus_counts_cpu``: inliers per hypothesis from the residuals themselves (float64), one pass.
 
-Threads: at most torch's, so that a process pinned to one thread stays on one.
+Threads: torch's; one thread runs the loops' serial builds.
 """
 
 from __future__ import annotations
+
+import types
+from collections.abc import Callable
 
 import numba
 import numpy as np
@@ -24,7 +27,25 @@ _MAX_THREADS = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore[attr-defined]
 
 
-@njit(parallel=True, cache=True)
+class _Kernel:
+    """A loop compiled twice, over OpenMP threads (its prange) and serially; called serially when torch has one
+    thread, so that a process pinned to one thread (a Ray actor) starts no OpenMP team, whose idle threads spin."""
+
+    def __init__(self, loop: Callable[..., None]) -> None:
+        serial = types.FunctionType(loop.__code__, loop.__globals__, loop.__name__)
+        serial.__qualname__ = f"{loop.__qualname__}_serial"  # numba's cache files are named by the qualname
+        self._parallel, self._serial = njit(parallel=True, cache=True)(loop), njit(cache=True)(serial)
+
+    def __call__(self, *args: object) -> None:
+        threads = min(torch.get_num_threads(), _MAX_THREADS)
+        if threads <= 1:
+            self._serial(*args)
+            return
+        numba.set_num_threads(threads)
+        self._parallel(*args)
+
+
+@_Kernel
 def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count):
     """sc, hard, tight (N, N) and near_count (N,) of float32 source / target coordinates (N,) each, in place."""
     n = sx.shape[0]
@@ -45,7 +66,7 @@ def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count):
         near_count[i] = count - (radius > zero)  # row i itself is within any positive radius
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def _near_pairs(sx, sy, sz, near_radius, near_count, offsets, out):
     """out[offsets[i] : offsets[i] + near_count[i]] = (i, j) for the j != i within near_radius of row i."""
     n = sx.shape[0]
@@ -71,7 +92,7 @@ def _popcount(word: np.uint64) -> np.uint64:
     return (word * np.uint64(0x0101010101010101)) >> np.uint64(56)
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def _second_order_sparse(hard, packed, rows, out):
     """out[s, j] = popcount(packed[rows[s]] & packed[j]) where hard[rows[s], j], else 0; out (S, N) float32."""
     n, words = hard.shape[1], packed.shape[1]
@@ -85,7 +106,7 @@ def _second_order_sparse(hard, packed, rows, out):
             out[s, j] = np.float32(count)
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def _consensus_counts(T, px, py, pz, qx, qy, qz, threshold_sq, weights, counts, weighted):
     """counts[h] = #{i : ||R_h p_i + t_h - q_i||^2 < threshold_sq}, weighted[h] = the sum of their weights[i],
     for T (H, 4, 4) float64 and coordinates (N,) float64."""
@@ -106,10 +127,6 @@ def _consensus_counts(T, px, py, pz, qx, qy, qz, threshold_sq, weights, counts, 
         weighted[h] = total
 
 
-def _use_torch_threads() -> None:
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), _MAX_THREADS)))
-
-
 def _axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The x, y, z columns of points (N, 3) as contiguous rows (so that the kernels' loads vectorise)."""
     x, y, z = (np.ascontiguousarray(axis) for axis in points.T)
@@ -123,7 +140,6 @@ def second_order_sparse_cpu(hard: torch.Tensor, hard_tight: torch.Tensor, rows: 
     words = np.zeros((len(tight), -(-bits.shape[1] // 8) * 8), dtype=np.uint8)
     words[:, : bits.shape[1]] = bits
     out = np.empty((len(rows), hard.shape[1]), dtype=np.float32)
-    _use_torch_threads()
     _second_order_sparse(hard.numpy(), words.view(np.uint64), rows.numpy(), out)
     return torch.from_numpy(out)
 
@@ -137,7 +153,6 @@ def consensus_counts_cpu(
     weighted = np.empty(len(T_target_source), dtype=np.float64)
     (px, py, pz), (qx, qy, qz) = _axes(src.double().numpy()), _axes(tgt.double().numpy())
     T, w = T_target_source.double().contiguous().numpy(), weights.double().contiguous().numpy()
-    _use_torch_threads()
     _consensus_counts(T, px, py, pz, qx, qy, qz, float(threshold_m) ** 2, w, counts, weighted)
     return torch.from_numpy(counts), torch.from_numpy(weighted)
 
@@ -155,7 +170,6 @@ def compatibility_cpu(
     hard = np.empty((n, n), dtype=np.bool_)
     tight = np.empty((n, n), dtype=np.bool_)
     near_count = np.zeros(n, dtype=np.int64)
-    _use_torch_threads()
     _fill(sx, sy, sz, tx, ty, tz, float(d), float(near_radius_m), sc, hard, tight, near_count)
     offsets = np.concatenate([[0], np.cumsum(near_count)[:-1]]).astype(np.int64)
     near = np.empty((int(near_count.sum()), 2), dtype=np.int64)

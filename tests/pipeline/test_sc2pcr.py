@@ -155,6 +155,28 @@ def test_the_fused_kernel_agrees_with_the_torch_blocks_on_a_real_scan(koide):
     np.testing.assert_array_equal(fused.source_near.numpy(), blocks.source_near.numpy())
 
 
+def test_the_serial_and_threaded_kernels_give_the_same_result():
+    """One torch thread runs the kernels' serial builds, more their OpenMP builds: the same arithmetic per pair."""
+    rng = np.random.default_rng(15)
+    src, tgt, T, _ = _planted(rng, 600, 0.5, noise_m=0.1)
+    p, q = _as_torch(src, tgt)
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            compat = compatibility(p, q, 0.6, 0.5)
+            rows = torch.arange(0, 600, 7)
+            sc2 = second_order_compatibility(compat.hard, compat.hard_tight, rows, sparse=True)
+            counts = inlier_counts(torch.from_numpy(np.stack([T, np.eye(4)])), p, q, 0.6, torch.ones(600))
+            results.append([compat.sc, compat.hard, compat.hard_tight, compat.source_near, sc2, *counts])
+    finally:
+        torch.set_num_threads(threads)
+    assert len(results[0][3]) > 0
+    for serial, threaded in zip(*results, strict=True):
+        assert torch.equal(serial, threaded)
+
+
 @pytest.mark.parametrize("sparse", [True, False], ids=["bit-packed", "int8"])
 def test_second_order_compatibility_matches_numpy(sparse):
     rng = np.random.default_rng(4)
