@@ -29,7 +29,8 @@ numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ign
 
 class _Kernel:
     """A loop compiled twice, over OpenMP threads (its prange) and serially; called serially when torch has one
-    thread, so that a process pinned to one thread (a Ray actor) starts no OpenMP team, whose idle threads spin."""
+    thread, so that a process pinned to one thread (a Ray actor) starts no OpenMP team: numba's would also raise
+    torch's thread count to numba's (restored after every threaded call)."""
 
     def __init__(self, loop: Callable[..., None]) -> None:
         serial = types.FunctionType(loop.__code__, loop.__globals__, loop.__name__)
@@ -37,12 +38,15 @@ class _Kernel:
         self._parallel, self._serial = njit(parallel=True, cache=True)(loop), njit(cache=True)(serial)
 
     def __call__(self, *args: object) -> None:
-        threads = min(torch.get_num_threads(), _MAX_THREADS)
+        torch_threads = torch.get_num_threads()
+        threads = min(torch_threads, _MAX_THREADS)
         if threads <= 1:
             self._serial(*args)
             return
         numba.set_num_threads(threads)
         self._parallel(*args)
+        # numba's OpenMP pool binds torch's libgomp (one soname) and, at launch, sets its thread count to numba's
+        torch.set_num_threads(torch_threads)
 
 
 @_Kernel

@@ -156,25 +156,28 @@ def test_the_fused_kernel_agrees_with_the_torch_blocks_on_a_real_scan(koide):
 
 
 def test_the_serial_and_threaded_kernels_give_the_same_result():
-    """One torch thread runs the kernels' serial builds, more their OpenMP builds: the same arithmetic per pair."""
+    """One torch thread runs the kernels' serial builds, more their OpenMP builds: the same arithmetic per pair, and
+    torch's thread count left as it was."""
     rng = np.random.default_rng(15)
     src, tgt, T, _ = _planted(rng, 600, 0.5, noise_m=0.1)
     p, q = _as_torch(src, tgt)
     threads = torch.get_num_threads()
     results = []
     try:
-        for n in (1, 2):
+X
             torch.set_num_threads(n)
             compat = compatibility(p, q, 0.6, 0.5)
             rows = torch.arange(0, 600, 7)
             sc2 = second_order_compatibility(compat.hard, compat.hard_tight, rows, sparse=True)
-            counts = inlier_counts(torch.from_numpy(np.stack([T, np.eye(4)])), p, q, 0.6, torch.ones(600))
+            weights = torch.from_numpy(np.random.default_rng(16).random(600))  # sums that depend on their order
+            counts = inlier_counts(torch.from_numpy(np.stack([T, np.eye(4)])), p, q, 0.6, weights)
             results.append([compat.sc, compat.hard, compat.hard_tight, compat.source_near, sc2, *counts])
+            assert torch.get_num_threads() == n  # numba's OpenMP pool shares torch's libgomp and must not resize it
     finally:
         torch.set_num_threads(threads)
     assert len(results[0][3]) > 0
-    for serial, threaded in zip(*results, strict=True):
-        assert torch.equal(serial, threaded)
+    for serial, *threaded in zip(*results, strict=True):
+        assert all(torch.equal(serial, other) for other in threaded)
 
 
 @pytest.mark.parametrize("sparse", [True, False], ids=["bit-packed", "int8"])
