@@ -164,7 +164,7 @@ def test_the_serial_and_threaded_kernels_give_the_same_result():
     threads = torch.get_num_threads()
     results = []
     try:
-X
+        for n in (1, 3, 2):  # 3 before 2: a first launch of numba's pool (2 threads here) would resize torch's
             torch.set_num_threads(n)
             compat = compatibility(p, q, 0.6, 0.5)
             rows = torch.arange(0, 600, 7)
