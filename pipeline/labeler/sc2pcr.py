@@ -150,7 +150,9 @@ def compatibility(
     src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
     tgt32 = (tgt - tgt.mean(dim=0)).float()
     n, device = len(src32), src.device
-    if fused if fused is not None else device.type == "cpu":
+    if fused is None:
+        fused = device.type == "cpu"
+    if fused:
         return Compatibility(*compatibility_cpu(src32, tgt32, d, near_radius_m))
     src_t, tgt_t = src32.T.contiguous(), tgt32.T.contiguous()
     sc = torch.empty((n, n), dtype=torch.float32, device=device)
