@@ -10,7 +10,9 @@
 4. label: a fixed pool of actors, at most ``IN_FLIGHT_PER_ACTOR`` shards queued per actor (backpressure);
    a lost actor / node / worker is replaced and its shards retried with exponential backoff, up to
    ``spec.max_retries`` times each; a per-pair failure is already a failed row and needs nothing here;
-5. publish: when every shard is committed or failed, write the epoch manifest (and drop unlisted files).
+5. publish: when every shard is committed or failed, write the epoch manifest (and drop unlisted files); an
+   object store unreachable through its per-request retries is retried here like a shard, so an outage of
+   seconds at the end of a job does not fail a job whose shards are all committed.
 
 Cancellation (``should_cancel()`` turning true) stops new shards, lets running ones finish, and publishes
 nothing. Run it as a process too: ``python -m workers.driver --spec job.json --job-id J --address auto``
@@ -234,13 +236,7 @@ class _JobRun:
             self.emit()
             return
         self.stop_actors()
-        manifest = store.write_manifest(
-            self.spec.epoch, len(plan.shards), self.failed, self.spec.model_dump(mode="json")
-        )
-        if manifest.complete:
-            store.collect_garbage(self.spec.epoch)
-        if self.spec.min_confidence > 0:
-            self.below_confidence = pairs_below_confidence(store, self.spec.epoch, self.spec.min_confidence)
+        self.with_store_retries("publish the epoch", lambda: self.publish(store, plan))
         if self.failed:
             listed = "; ".join(f"shard {s}: {reason}" for s, reason in sorted(self.failed.items()))
             error = f"{len(self.failed)} of {len(plan.shards)} shards failed ({sorted(self.failed)}): {listed}"
@@ -248,6 +244,29 @@ class _JobRun:
         else:
             self.report.progress = self.progress(state="succeeded")
         self.emit()
+
+    def publish(self, store: LabelStore, plan: JobPlan) -> None:
+        """Write the manifest, drop unlisted files, count the rows below the confidence bar; idempotent."""
+        spec = self.spec
+        manifest = store.write_manifest(spec.epoch, len(plan.shards), self.failed, spec.model_dump(mode="json"))
+        if manifest.complete:
+            store.collect_garbage(spec.epoch)
+        if spec.min_confidence > 0:
+            self.below_confidence = pairs_below_confidence(store, spec.epoch, spec.min_confidence)
+
+    def with_store_retries(self, what: str, step: Callable[[], None]) -> None:
+        """``step()``, retried with the shards' backoff (up to ``spec.max_retries`` times) while the object store
+        stays unavailable through its own per-request retries."""
+        for retries in range(self.spec.max_retries + 1):
+            try:
+                step()
+                return
+            except ObjectStoreUnavailableError as error:
+                if retries == self.spec.max_retries:
+                    raise
+                delay = min(BACKOFF_MAX_S, BACKOFF_BASE_S * 2**retries)
+                log.warning("job %s: %s: retry %d in %.1f s (%s)", self.job_id, what, retries + 1, delay, error)
+                time.sleep(delay)
 
     # the actor pool
 
