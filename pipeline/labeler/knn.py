@@ -1,12 +1,31 @@
-"""Feature-space nearest neighbours by chunked matmul + topk (faster than tree search at d = 32 on the CPU)."""
+"""Feature-space nearest neighbours by chunked matmul + top-k (faster than tree search at d = 32 on the CPU).
+
+On the CPU the top k of each float32 similarity block is selected by ``knn_cpu``'s kernels (one read of the
+block, not ``torch.topk``'s several passes); elsewhere, and for other dtypes, by torch.
+"""
 
 from __future__ import annotations
 
 import torch
 
+from pipeline.labeler.knn_cpu import top_rows_cpu
+
 # query rows per matmul: 256 x 20k float32 similarities (20 MB) stay in cache for topk; 4096-row blocks (320 MB)
 # made matmul + top-5 about 1.7x slower on this project's CPU machine (one thread, 20k x 20k, d = 32)
 DEFAULT_CHUNK = 256
+
+
+def _kernel_path(block: torch.Tensor) -> bool:
+    return block.device.type == "cpu" and block.dtype == torch.float32
+
+
+def _top(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(values, indices) of the top k of every row of block, descending, ties by ascending index on the CPU."""
+    if _kernel_path(block):
+        return top_rows_cpu(block, k)
+    # the nearest neighbour alone by max: 1.6x faster than topk (20k x 28k here), the first of equal maxima
+    top = torch.max(block, dim=1, keepdim=True) if k == 1 else torch.topk(block, k, dim=1)
+    return top.values, top.indices
 
 
 def feature_topk(
@@ -20,11 +39,9 @@ def feature_topk(
         raise ValueError(f"top-{k} needs at least {k} keys, got {len(keys)}")
     sims, idx = [], []
     for first in range(0, len(queries), chunk):
-        block = queries[first : first + chunk] @ keys.T  # (chunk, B)
-        # the nearest neighbour alone by max: 1.6x faster than topk (20k x 28k here), the first of equal maxima
-        top = torch.max(block, dim=1, keepdim=True) if k == 1 else torch.topk(block, k, dim=1)
-        sims.append(top.values)
-        idx.append(top.indices)
+        values, indices = _top(queries[first : first + chunk] @ keys.T, k)  # (chunk, B) -> (chunk, k)
+        sims.append(values)
+        idx.append(indices)
     if not sims:
         return queries.new_zeros((0, k)), torch.zeros((0, k), dtype=torch.int64, device=queries.device)
     return torch.cat(sims), torch.cat(idx)

@@ -9,47 +9,19 @@
   exact integer counts like the dense int8 product, and cheaper below about a quarter of hard entries.
 - ``consensus_counts_cpu``: inliers per hypothesis from the residuals themselves (float64), one pass.
 
-Threads: torch's; one thread runs the loops' serial builds.
+Threads: torch's; one thread runs the loops' serial builds (``pipeline.labeler.kernels``).
 """
 
 from __future__ import annotations
 
-import types
-from collections.abc import Callable
-
-import numba
 import numpy as np
 import torch
 from numba import njit, prange
 
-_MAX_THREADS = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
-# OpenMP first (libgomp, as torch): numba would try an older system TBB first and warn that it is disabled
-numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore[attr-defined]
+from pipeline.labeler.kernels import Kernel
 
 
-class _Kernel:
-    """A loop compiled twice, over OpenMP threads (its prange) and serially; called serially when torch has one
-    thread, so that a process pinned to one thread (a Ray actor) starts no OpenMP team: numba's would also raise
-    torch's thread count to numba's (restored after every threaded call)."""
-
-    def __init__(self, loop: Callable[..., None]) -> None:
-        serial = types.FunctionType(loop.__code__, loop.__globals__, loop.__name__)
-        serial.__qualname__ = f"{loop.__qualname__}_serial"  # numba's cache files are named by the qualname
-        self._parallel, self._serial = njit(parallel=True, cache=True)(loop), njit(cache=True)(serial)
-
-    def __call__(self, *args: object) -> None:
-        torch_threads = torch.get_num_threads()
-        threads = min(torch_threads, _MAX_THREADS)
-        if threads <= 1:
-            self._serial(*args)
-            return
-        numba.set_num_threads(threads)
-        self._parallel(*args)
-        # numba's OpenMP pool binds torch's libgomp (one soname) and, at launch, sets its thread count to numba's
-        torch.set_num_threads(torch_threads)
-
-
-@_Kernel
+@Kernel
 def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count):
     """sc, hard, tight (N, N) and near_count (N,) of float32 source / target coordinates (N,) each, in place."""
     n = sx.shape[0]
@@ -70,7 +42,7 @@ def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count):
         near_count[i] = count - (radius > zero)  # row i itself is within any positive radius
 
 
-@_Kernel
+@Kernel
 def _near_pairs(sx, sy, sz, near_radius, near_count, offsets, out):
     """out[offsets[i] : offsets[i] + near_count[i]] = (i, j) for the j != i within near_radius of row i."""
     n = sx.shape[0]
@@ -96,7 +68,7 @@ def _popcount(word: np.uint64) -> np.uint64:
     return (word * np.uint64(0x0101010101010101)) >> np.uint64(56)
 
 
-@_Kernel
+@Kernel
 def _second_order_sparse(hard, packed, rows, out):
     """out[s, j] = popcount(packed[rows[s]] & packed[j]) where hard[rows[s], j], else 0; out (S, N) float32."""
     n, words = hard.shape[1], packed.shape[1]
@@ -110,7 +82,7 @@ def _second_order_sparse(hard, packed, rows, out):
             out[s, j] = np.float32(count)
 
 
-@_Kernel
+@Kernel
 def _consensus_counts(T, px, py, pz, qx, qy, qz, threshold_sq, weights, counts, weighted):
     """counts[h] = #{i : ||R_h p_i + t_h - q_i||^2 < threshold_sq}, weighted[h] = the sum of their weights[i],
     for T (H, 4, 4) float64 and coordinates (N,) float64."""

@@ -1,0 +1,74 @@
+"""Feature top-k: the CPU kernel against torch.topk / a stable sort, and the torch path it replaces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pipeline.labeler.knn import feature_topk
+from pipeline.labeler.knn_cpu import GROUP, top_rows_cpu
+
+
+def stable_top(block: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reference: descending values, ties by ascending index (a stable sort of the negated values)."""
+    order = np.argsort(-block, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(block, order, axis=1), order
+
+
+@pytest.mark.parametrize("width", [5, GROUP - 1, GROUP, 3 * GROUP + 7, 1000])
+@pytest.mark.parametrize("k", [1, 2, 5])
+def test_the_kernel_gives_the_top_k_of_every_row_in_order(width: int, k: int) -> None:
+    generator = torch.Generator().manual_seed(width * 10 + k)
+    block = torch.randn(37, width, generator=generator)
+    values, indices = top_rows_cpu(block, k)
+    expected_values, expected_indices = stable_top(block.numpy(), k)
+    np.testing.assert_array_equal(indices.numpy(), expected_indices)
+    np.testing.assert_array_equal(values.numpy(), expected_values)
+    reference = torch.topk(block, k, dim=1)  # distinct values: torch's order is the same
+    assert torch.equal(indices, reference.indices) and torch.equal(values, reference.values)
+
+
+def test_ties_keep_the_first_index_and_infinities_are_ranked() -> None:
+    rows = np.array(
+        [
+            [0.5, 0.5, 0.1, 0.5, 0.9] + [0.0] * 30,  # equal maxima across groups and within one
+            [-np.inf] * 35,  # nothing finite: the first k, in order
+            [1.0] + [-np.inf] * 33 + [2.0],
+            [0.0] * 17 + [3.0] + [0.0] * 17,
+        ],
+        dtype=np.float32,
+    )
+    for k in (1, 3, 4):
+        values, indices = top_rows_cpu(torch.from_numpy(rows), k)
+        expected_values, expected_indices = stable_top(rows, k)
+        np.testing.assert_array_equal(indices.numpy(), expected_indices)
+        np.testing.assert_array_equal(values.numpy(), expected_values)
+
+
+def test_the_kernel_path_of_feature_topk_equals_the_torch_path() -> None:
+    """Unit features as DCRM's: the same neighbours and similarities as matmul + torch.topk / torch.max (the
+    previous implementation, still the path for other devices and dtypes), at one and two threads."""
+    generator = torch.Generator().manual_seed(3)
+    queries = F.normalize(torch.randn(700, 32, generator=generator), dim=1)
+    keys = F.normalize(torch.randn(2100, 32, generator=generator), dim=1)
+    threads = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            for k in (1, 5):
+                values, indices = feature_topk(queries, keys, k, chunk=256)
+                block = queries @ keys.T
+                top = torch.max(block, dim=1, keepdim=True) if k == 1 else torch.topk(block, k, dim=1)
+                assert torch.equal(indices, top.indices)
+                torch.testing.assert_close(values, top.values, rtol=0, atol=1e-6)  # one matmul vs chunks
+                as_double = feature_topk(queries.double(), keys.double(), k)  # the torch path
+                assert torch.equal(as_double[1], indices)
+            assert torch.get_num_threads() == n
+    finally:
+        torch.set_num_threads(threads)
+    with pytest.raises(ValueError, match="top-5 needs at least 5 keys"):
+        feature_topk(queries, keys[:4], 5)
+    empty_values, empty_indices = feature_topk(queries[:0], keys, 5)
+    assert empty_values.shape == (0, 5) and empty_indices.shape == (0, 5)
