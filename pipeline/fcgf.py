@@ -28,6 +28,7 @@ from pipeline.sparse import (
     two_conv_maps,
     voxelize,
 )
+from pipeline.sparse.kernel_map import KernelMap
 
 CHECKPOINT_VERSION = 1
 _CHECKPOINT_KEYS = ("schema_version", "config", "state_dict")
@@ -60,6 +61,8 @@ class FCGFConfig(BaseModel):
         return value
 
 
+RowMaps = tuple[torch.Tensor, KernelMap, KernelMap]  # (input rows, first conv's map, second conv's map)
+
 SMALL_FCGF = FCGFConfig(encoder_channels=(16, 32, 64, 96), decoder_channels=(32, 32, 32, 64))
 """A narrow variant (about 1.7 M parameters) for CPU runs, the demo and tests."""
 
@@ -79,7 +82,11 @@ class BasicBlockBN(nn.Module):
         return relu(out.replace_features(out.features + x.features))
 
     def forward_rows(
-        self, features: Callable[[torch.Tensor], torch.Tensor], manager: CoordinateManager, rows: torch.Tensor
+        self,
+        features: Callable[[torch.Tensor], torch.Tensor],
+        manager: CoordinateManager,
+        rows: torch.Tensor,
+        maps: RowMaps | None = None,
     ) -> torch.Tensor:
         """The block's output at stride-1 voxels ``rows`` (R,) only: (R, C).
 
@@ -87,13 +94,18 @@ class BasicBlockBN(nn.Module):
         them only there. conv2 runs on its outputs ``rows`` and conv1 on their neighbours (kernel maps restricted
         to those output rows), so the cost follows R, not the cloud. BatchNorm takes its statistics from the rows
         it sees, so in training mode the result equals ``forward``'s rows when ``rows`` is every voxel; in eval
-        mode it equals them for any rows.
+        mode it equals them for any rows. ``maps``: ``self.row_maps(manager, rows)``, for callers that run the block
+        on the same rows again (an M-step's SGD steps).
         """
-        rows_in, first, second = two_conv_maps(manager.kernel_map(1, 1, self.conv1.kernel_size), rows)
+        rows_in, first, second = maps or self.row_maps(manager, rows)
         x = features(rows_in)
         hidden = torch.relu(self.norm1.norm(sparse_conv(x, self.conv1.weight, first)))
         out = self.norm2.norm(sparse_conv(hidden, self.conv2.weight, second))
         return torch.relu(out + x[torch.searchsorted(rows_in, rows)])
+
+    def row_maps(self, manager: CoordinateManager, rows: torch.Tensor) -> RowMaps:
+        """The restricted kernel maps of ``forward_rows`` at ``rows``."""
+        return two_conv_maps(manager.kernel_map(1, 1, self.conv1.kernel_size), rows)
 
 
 class ResUNetBN2C(nn.Module):

@@ -20,6 +20,7 @@ Choices the paper leaves open are fields of ``SatrConfig`` or are stated in the 
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Sequence
@@ -31,7 +32,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from pipeline.fcgf import BasicBlockBN, HardestContrastiveConfig
+from pipeline.fcgf import BasicBlockBN, HardestContrastiveConfig, RowMaps
 from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, DcrmResult, PairCues, average_rank, pair_cues, run_dcrm
 from pipeline.labeler.inputs import CloudInput, PairInput
 from pipeline.sparse import CoordinateManager, SparseTensor
@@ -149,11 +150,13 @@ class SatrModule(nn.Module):
         features_sem: torch.Tensor | None,
         manager: CoordinateManager | None,
         rows: torch.Tensor | None = None,
+        maps: RowMaps | None = None,
     ) -> torch.Tensor:
         """h_g (eq. high) at the voxels ``rows`` (R,) int64, default every voxel: (R, d_geo).
 
         features_geo (N, d_geo), features_sem (N, d_sem) on the voxels of ``manager.coords(1)``; with ``rows`` the
-        shared latent space and f_psi are computed only where those rows need them (``BasicBlockBN.forward_rows``).
+        shared latent space and f_psi are computed only where those rows need them (``BasicBlockBN.forward_rows``;
+        ``maps``: its restricted kernel maps at ``rows``, when they are reused).
         """
         if features_sem is None or manager is None:
             raise ValueError("the residual extractor needs features_sem and the voxel coordinates")
@@ -163,7 +166,7 @@ class SatrModule(nn.Module):
 
         if rows is None:
             return self.w_out(self.f_psi(SparseTensor(latent(slice(None)), 1, manager)).features)
-        return self.w_out(self.f_psi.forward_rows(latent, manager, rows))
+        return self.w_out(self.f_psi.forward_rows(latent, manager, rows, maps))
 
     def refine(self, features_geo: torch.Tensor, h_g: torch.Tensor | None) -> torch.Tensor:
         """F_refined = h_r + f_omega(h_r), h_r = F_geo + tanh(alpha) sg(h_g) (eq. low), row by row (R, d_geo)."""
@@ -371,9 +374,10 @@ def refine_batch(
         start = time.perf_counter()
         reconstruction_rows = _reconstruction_sample(stacked, config.reconstruction_sample, generator)
         training = [_training_subset(result, config.training_queries, generator) for result in results]
+        step = _step_rows(module, stacked, training, reconstruction_rows, config)
         for _ in range(config.steps_per_iteration):
             optimiser.zero_grad(set_to_none=True)
-            loss = _satr_loss(module, stacked, training, h_g, reconstruction_rows, config, generator)
+            loss = _satr_loss(module, stacked, step, h_g, config, generator)
             loss.backward()
             optimiser.step()
             schedule.step()
@@ -535,37 +539,79 @@ def _split(features: torch.Tensor, stacked: _Stacked) -> list[tuple[torch.Tensor
     return [(rows[2 * i], rows[2 * i + 1]) for i in range(len(rows) // 2)]
 
 
-def _satr_loss(
+@dataclass(frozen=True, eq=False)
+class _StepRows:
+    """What the losses of one M-step read, fixed for its SGD steps (C_hat and the samples are drawn per M-step)."""
+
+    results: Sequence[DcrmResult]  # the training subsets of C_hat, one per pair, in the rows of each cloud
+    rows: torch.Tensor  # (R,) ascending stacked rows the refiner runs on
+    matches: tuple[tuple[DcrmMatches, DcrmMatches], ...]  # ('rerank') per pair, both directions in rows of ``rows``
+    cloud_rows: tuple[slice, ...]  # per cloud, its part of ``rows`` (ascending rows: a contiguous part)
+    reconstruction_rows: torch.Tensor | None  # (S,) ascending stacked rows of L_rec; None: every voxel
+    reconstruction_maps: RowMaps | None  # f_psi's kernel maps restricted to them
+    reconstruction_clouds: tuple[slice, ...]  # per cloud, its part of the L_rec rows
+
+
+def _step_rows(
     module: SatrModule,
     stacked: _Stacked,
     results: Sequence[DcrmResult],
-    h_g: torch.Tensor | None,
     reconstruction_rows: torch.Tensor | None,
+    config: SatrConfig,
+) -> _StepRows:
+    rows = _rows_read(stacked, results, config)
+    lookup = torch.full((stacked.num_voxels,), -1, dtype=torch.int64, device=rows.device)
+    lookup[rows] = torch.arange(len(rows), device=rows.device)
+    matches = []
+    if config.loss == "rerank":
+        for index, result in enumerate(results):
+            first_src, first_tgt = stacked.offsets[2 * index], stacked.offsets[2 * index + 1]
+            forward = replace(result.forward, src_rows=lookup[result.forward.src_rows + first_src],
+                              candidates=lookup[result.forward.candidates + first_tgt])  # fmt: skip
+            backward = replace(result.backward, src_rows=lookup[result.backward.src_rows + first_tgt],
+                               candidates=lookup[result.backward.candidates + first_src])  # fmt: skip
+            matches.append((forward, backward))
+    maps = None
+    if reconstruction_rows is not None and module.has_residual and stacked.manager is not None:
+        maps = module.f_psi.row_maps(stacked.manager, reconstruction_rows)
+    sampled = reconstruction_rows
+    if sampled is None:
+        sampled = torch.arange(stacked.num_voxels, device=rows.device)
+    return _StepRows(
+        results, rows, tuple(matches), _cloud_slices(rows, stacked), reconstruction_rows, maps,
+        _cloud_slices(sampled, stacked),
+    )  # fmt: skip
+
+
+def _cloud_slices(rows: torch.Tensor, stacked: _Stacked) -> tuple[slice, ...]:
+    """Per cloud, the part of ascending stacked ``rows`` that lies in it."""
+    bounds = torch.searchsorted(rows, torch.tensor(stacked.offsets, device=rows.device)).tolist()
+    return tuple(slice(a, b) for a, b in itertools.pairwise(bounds))
+
+
+def _satr_loss(
+    module: SatrModule,
+    stacked: _Stacked,
+    step: _StepRows,
+    h_g: torch.Tensor | None,
     config: SatrConfig,
     generator: torch.Generator,
 ) -> torch.Tensor:
     """L_SATR (eq. full_loss) of the batch: the mean over pairs of R_P + R_Q + L_rerank + L_rec.
 
-    The refiner runs on the rows the losses read: the queries of C_hat and their candidate sets (every voxel for
-    the 'reg' loss, which samples its own pool); R_P and R_Q are the volume of those rows of each cloud; L_rec is
-    taken on ``reconstruction_rows`` (None: every voxel). ``h_g`` (N, d_geo) is the E-step's, read by the refiner.
+    The refiner runs on the rows the losses read (``step.rows``): the queries of C_hat and their candidate sets
+    (every voxel for the 'reg' loss, which samples its own pool); R_P and R_Q are the volume of those rows of each
+    cloud; L_rec is taken on ``step.reconstruction_rows``. ``h_g`` (N, d_geo) is the E-step's, read by the refiner.
     """
-    rows = _rows_read(stacked, results, config)
+    rows = step.rows
     unit = F.normalize(module.refine(stacked.features_geo[rows], None if h_g is None else h_g[rows]), dim=1)
-    lookup = torch.full((stacked.num_voxels,), -1, dtype=torch.int64, device=rows.device)
-    lookup[rows] = torch.arange(len(rows), device=rows.device)
     total = unit.new_zeros(())
-    for index, result in enumerate(results):
-        first_src, first_tgt = stacked.offsets[2 * index], stacked.offsets[2 * index + 1]
+    for index, result in enumerate(step.results):
         if config.loss == "rerank":
-            # the matches with their rows moved to the rows of ``unit``
-            forward = replace(result.forward, src_rows=lookup[result.forward.src_rows + first_src],
-                              candidates=lookup[result.forward.candidates + first_tgt])  # fmt: skip
-            backward = replace(result.backward, src_rows=lookup[result.backward.src_rows + first_tgt],
-                               candidates=lookup[result.backward.candidates + first_src])  # fmt: skip
+            forward, backward = step.matches[index]
             total = total + rerank_loss(unit, unit, forward, config.tau) + rerank_loss(unit, unit, backward, config.tau)
         else:
-            unit_src, unit_tgt = (unit[lookup[stacked.rows_of(2 * index + side)]] for side in (0, 1))
+            unit_src, unit_tgt = (unit[step.cloud_rows[2 * index + side]] for side in (0, 1))  # every voxel
             pairs = torch.cat(
                 [
                     torch.stack([result.forward.src_rows, result.forward.tgt_rows], dim=1),
@@ -578,22 +624,21 @@ def _satr_loss(
             )
         if config.use_volume_regulariser:
             for cloud in (2 * index, 2 * index + 1):
-                in_cloud = (rows >= stacked.offsets[cloud]) & (rows < stacked.offsets[cloud + 1])
-                total = total + volume_regulariser(unit[in_cloud], config.gamma, config.eps)
+                total = total + volume_regulariser(unit[step.cloud_rows[cloud]], config.gamma, config.eps)
     if module.has_residual and stacked.features_sem is not None:
         # L_rec^P + L_rec^Q of every pair on the sampled rows; the division below makes it a mean over pairs
-        h_sample = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager, reconstruction_rows)
-        sampled = reconstruction_rows
+        sampled = step.reconstruction_rows
+        h_sample = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager, sampled,
+                                   step.reconstruction_maps)  # fmt: skip
         if sampled is None:
             sampled = torch.arange(stacked.num_voxels, device=h_sample.device)
-        reconstruction = module.reconstruct(stacked.features_geo[sampled], h_sample)
-        cloud_of_row = torch.bucketize(sampled, torch.tensor(stacked.offsets[1:], device=sampled.device), right=True)
+        reconstructed = module.reconstruct(stacked.features_geo[sampled], h_sample)
         per_cloud = [
-            reconstruction_loss(stacked.features_sem[sampled[cloud_of_row == c]], reconstruction[cloud_of_row == c])
-            for c in range(len(stacked.offsets) - 1)
+            reconstruction_loss(stacked.features_sem[sampled[part]], reconstructed[part])
+            for part in step.reconstruction_clouds
         ]
         total = total + torch.stack(per_cloud).sum()
-    return total / len(results)
+    return total / len(step.results)
 
 
 def _rows_read(stacked: _Stacked, results: Sequence[DcrmResult], config: SatrConfig) -> torch.Tensor:
