@@ -178,9 +178,9 @@ def format_table(results: dict[str, dict[str, Any]], resamples: int) -> str:
     from pipeline.metrics import DISTANCE_BINS, bootstrap_recall, summarize
 
     names = list(results)
-    pairs = results[names[0]]["pairs"]
+    pairs = [tuple(p) for p in results[names[0]]["pairs"]]  # tuples when just evaluated, lists read from JSON
     for name in names:
-        if results[name]["pairs"] != pairs:
+        if [tuple(p) for p in results[name]["pairs"]] != pairs:
             raise ValueError(f"row {name!r} was evaluated on other test pairs than {names[0]!r}")
     distances = results[names[0]]["distance_m"]
     success = np.array([results[n]["success"] for n in names])
