@@ -1,0 +1,65 @@
+"""The driver's publish step through an object-store outage: retried like a shard, or the job fails naming the store.
+
+The store is a bucket on the test S3 server, reached through an ``EndpointProxy`` that is down when publishing
+starts and comes back 1.5 s later; each request is tried once (``CAESAR_OBJECT_IO_ATTEMPTS=1``), so only the
+driver's own retries can carry the step over the outage.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline import objstore
+from pipeline.objstore import ObjectStoreUnavailableError
+from tests import s3_server
+from tests.workers.conftest import make_spec
+from workers.driver import _JobRun
+from workers.shards import plan_job
+from workers.store import open_store
+
+OUTAGE_S = 1.5  # shorter than the driver's backoff over 3 retries (0.5 + 1 + 2 s), longer than one retry's
+
+
+def publish_during_outage(
+    small_kitti: Path, bucket: str, max_retries: int, monkeypatch: pytest.MonkeyPatch
+) -> tuple[str, float, s3_server.EndpointProxy]:
+    """Claim an epoch of a bucket store, take the endpoint away, and publish; returns (store URI, seconds, proxy)."""
+    spec = make_spec(small_kitti, f"s3://{bucket}/store", max_retries=max_retries)
+    plan = plan_job(spec)
+    store = open_store(spec.store, create=True)
+    store.claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, "job-publish")
+    run = _JobRun(spec, "job-publish", None, lambda: False, None)
+    proxy = s3_server.EndpointProxy(s3_server.free_port(), int(os.environ[s3_server.PORT_ENV]))
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{proxy.port}")  # the proxy, not yet listening
+    monkeypatch.setenv(objstore.ATTEMPTS_ENV, "1")
+    restart = threading.Timer(OUTAGE_S, proxy.start)
+    restart.start()
+    start = time.monotonic()
+    try:
+        run.with_store_retries("publish the epoch", lambda: run.publish(store, plan))
+        return spec.store, time.monotonic() - start, proxy
+    finally:
+        restart.join()
+        proxy.stop()
+
+
+def test_publishing_is_retried_through_an_outage(
+    small_kitti: Path, s3_bucket: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    uri, seconds, proxy = publish_during_outage(small_kitti, s3_bucket, 3, monkeypatch)
+    assert seconds >= OUTAGE_S and proxy.connections >= 1  # it waited for the endpoint and got through
+    monkeypatch.undo()
+    manifest = open_store(uri).epoch(0).manifest
+    assert manifest.shards_planned == len(plan_job(make_spec(small_kitti, uri)).shards) and not manifest.complete
+
+
+def test_an_outage_longer_than_the_retries_fails_the_step(
+    small_kitti: Path, s3_bucket: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with pytest.raises(ObjectStoreUnavailableError, match=f"s3://{s3_bucket}/store"):
+        publish_during_outage(small_kitti, s3_bucket, 0, monkeypatch)  # no retry: the outage outlasts one try
