@@ -18,6 +18,7 @@ from torch import nn
 
 from pipeline.sparse import (
     CoordinateManager,
+    RowMaps,
     SparseBatchNorm,
     SparseConv3d,
     SparseConvTranspose3d,
@@ -28,7 +29,6 @@ from pipeline.sparse import (
     two_conv_maps,
     voxelize,
 )
-from pipeline.sparse.kernel_map import KernelMap
 
 CHECKPOINT_VERSION = 1
 _CHECKPOINT_KEYS = ("schema_version", "config", "state_dict")
@@ -60,8 +60,6 @@ class FCGFConfig(BaseModel):
             raise ValueError(f"conv1_kernel_size must be odd (a submanifold conv), got {value}")
         return value
 
-
-RowMaps = tuple[torch.Tensor, KernelMap, KernelMap]  # (input rows, first conv's map, second conv's map)
 
 SMALL_FCGF = FCGFConfig(encoder_channels=(16, 32, 64, 96), decoder_channels=(32, 32, 32, 64))
 """A narrow variant (about 1.7 M parameters) for CPU runs, the demo and tests."""

@@ -236,7 +236,7 @@ class _JobRun:
             self.emit()
             return
         self.stop_actors()
-        self.with_store_retries("publish the epoch", lambda: self.publish(store, plan))
+        self.publish(store, plan)
         if self.failed:
             listed = "; ".join(f"shard {s}: {reason}" for s, reason in sorted(self.failed.items()))
             error = f"{len(self.failed)} of {len(plan.shards)} shards failed ({sorted(self.failed)}): {listed}"
@@ -246,26 +246,23 @@ class _JobRun:
         self.emit()
 
     def publish(self, store: LabelStore, plan: JobPlan) -> None:
-        """Write the manifest, drop unlisted files, count the rows below the confidence bar; idempotent."""
+        """Write the manifest, drop unlisted files, count the rows below the confidence bar; retried with the shards'
+        backoff (up to ``spec.max_retries`` times) while the object store stays unavailable through its own
+        per-request retries. Every step is idempotent."""
         spec = self.spec
-        manifest = store.write_manifest(spec.epoch, len(plan.shards), self.failed, spec.model_dump(mode="json"))
-        if manifest.complete:
-            store.collect_garbage(spec.epoch)
-        if spec.min_confidence > 0:
-            self.below_confidence = pairs_below_confidence(store, spec.epoch, spec.min_confidence)
-
-    def with_store_retries(self, what: str, step: Callable[[], None]) -> None:
-        """``step()``, retried with the shards' backoff (up to ``spec.max_retries`` times) while the object store
-        stays unavailable through its own per-request retries."""
-        for retries in range(self.spec.max_retries + 1):
+        for retries in range(spec.max_retries + 1):
             try:
-                step()
+                manifest = store.write_manifest(spec.epoch, len(plan.shards), self.failed, spec.model_dump(mode="json"))
+                if manifest.complete:
+                    store.collect_garbage(spec.epoch)
+                if spec.min_confidence > 0:
+                    self.below_confidence = pairs_below_confidence(store, spec.epoch, spec.min_confidence)
                 return
             except ObjectStoreUnavailableError as error:
-                if retries == self.spec.max_retries:
+                if retries == spec.max_retries:
                     raise
-                delay = min(BACKOFF_MAX_S, BACKOFF_BASE_S * 2**retries)
-                log.warning("job %s: %s: retry %d in %.1f s (%s)", self.job_id, what, retries + 1, delay, error)
+                delay = _backoff_s(retries + 1)
+                log.warning("job %s: publishing retry %d in %.1f s (%s)", self.job_id, retries + 1, delay, error)
                 time.sleep(delay)
 
     # the actor pool
@@ -398,7 +395,7 @@ class _JobRun:
             self.failed[call.shard] = _short(f"gave up after {retries} attempts: {reason}", 500)
             self.emit()
             return
-        delay = min(BACKOFF_MAX_S, BACKOFF_BASE_S * 2 ** (retries - 1))
+        delay = _backoff_s(retries)
         log.warning("job %s: shard %d retry %d in %.1f s (%s)", self.job_id, call.shard, retries, delay, reason[:200])
         self.waiting[call.shard] = time.monotonic() + delay
 
@@ -481,6 +478,11 @@ def _classify(error: Exception) -> str:
     if isinstance(error, rx.ObjectLostError | rx.ObjectStoreFullError | rx.OutOfDiskError | rx.RaySystemError):
         return "transient"
     return "deterministic"
+
+
+def _backoff_s(retry: int) -> float:
+    """The wait before retry number ``retry`` (1, 2, ...) of a shard or of publishing: doubling, capped."""
+    return min(BACKOFF_MAX_S, BACKOFF_BASE_S * 2 ** (retry - 1))
 
 
 def _short(text: str, limit: int = MAX_ERROR_CHARS) -> str:

@@ -42,8 +42,3 @@ class Kernel:
         numba.set_num_threads(threads)
         self._parallel(*args)
         torch.set_num_threads(torch_threads)
-
-
-def kernel(fastmath: bool | set[str] = False) -> Callable[[Callable[..., None]], Kernel]:
-    """``@kernel(fastmath=...)``: a ``Kernel`` of the decorated loop."""
-    return lambda loop: Kernel(loop, fastmath)

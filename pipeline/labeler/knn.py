@@ -15,13 +15,9 @@ from pipeline.labeler.knn_cpu import top_rows_cpu
 DEFAULT_CHUNK = 256
 
 
-def _kernel_path(block: torch.Tensor) -> bool:
-    return block.device.type == "cpu" and block.dtype == torch.float32
-
-
 def _top(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(values, indices) of the top k of every row of block, descending, ties by ascending index on the CPU."""
-    if _kernel_path(block):
+    if block.device.type == "cpu" and block.dtype == torch.float32:
         return top_rows_cpu(block, k)
     # the nearest neighbour alone by max: 1.6x faster than topk (20k x 28k here), the first of equal maxima
     top = torch.max(block, dim=1, keepdim=True) if k == 1 else torch.topk(block, k, dim=1)

@@ -11,18 +11,20 @@ similarities are the blocks' own values (torch's matmul), so they equal ``torch.
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import torch
 from numba import prange
 
-from pipeline.labeler.kernels import kernel
+from pipeline.labeler.kernels import Kernel
 
 GROUP = 16  # keys per group maximum: one AVX-512 register of float32
 # fast-math flags that let LLVM vectorise the maxima but keep infinities (the empty list's threshold)
 _FAST = {"nsz", "reassoc", "arcp", "contract"}
 
 
-@kernel(fastmath=_FAST)
+@partial(Kernel, fastmath=_FAST)
 def _top_rows(block, k, values, indices):
     """values, indices (R, k): the top k of every row of block (R, B) float32, B >= k."""
     rows, width = block.shape

@@ -32,10 +32,10 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from pipeline.fcgf import BasicBlockBN, HardestContrastiveConfig, RowMaps
+from pipeline.fcgf import BasicBlockBN, HardestContrastiveConfig
 from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, DcrmResult, PairCues, average_rank, pair_cues, run_dcrm
 from pipeline.labeler.inputs import CloudInput, PairInput
-from pipeline.sparse import CoordinateManager, SparseTensor
+from pipeline.sparse import CoordinateManager, RowMaps, SparseTensor
 
 
 class SatrConfig(BaseModel):

@@ -3,6 +3,7 @@
 from pipeline.sparse.conv import sparse_conv
 from pipeline.sparse.kernel_map import (
     KernelMap,
+    RowMaps,
     build_kernel_map,
     kernel_offsets,
     neighbour_rows,
@@ -23,6 +24,7 @@ from pipeline.sparse.voxelize import Voxelization, voxelize, voxelize_batch
 __all__ = [
     "CoordinateManager",
     "KernelMap",
+    "RowMaps",
     "SparseBatchNorm",
     "SparseConv3d",
     "SparseConvTranspose3d",

@@ -173,7 +173,10 @@ def neighbour_rows(kernel_map: KernelMap, out_rows: torch.Tensor) -> torch.Tenso
     return torch.unique(table[table < kernel_map.num_in])
 
 
-def two_conv_maps(kernel_map: KernelMap, rows: torch.Tensor) -> tuple[torch.Tensor, KernelMap, KernelMap]:
+RowMaps = tuple[torch.Tensor, KernelMap, KernelMap]  # (input rows, first conv's map, second conv's map)
+
+
+def two_conv_maps(kernel_map: KernelMap, rows: torch.Tensor) -> RowMaps:
     """What two stacked submanifold convs over ``kernel_map`` need for their outputs at ``rows`` only.
 
     Returns (rows_in, first, second): the first conv maps features at ``rows_in`` (S,) to the rows the second

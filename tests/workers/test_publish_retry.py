@@ -41,7 +41,7 @@ def publish_during_outage(
     restart.start()
     start = time.monotonic()
     try:
-        run.with_store_retries("publish the epoch", lambda: run.publish(store, plan))
+        run.publish(store, plan)
         return spec.store, time.monotonic() - start, proxy
     finally:
         restart.join()
