@@ -362,6 +362,55 @@ def run_dcrm(
     return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
 
 
+def complete_dcrm(
+    features_src: torch.Tensor,
+    features_tgt: torch.Tensor,
+    cues: PairCues,
+    config: DcrmConfig,
+    queried: DcrmResult,
+    query_rows: tuple[torch.Tensor, torch.Tensor],
+) -> DcrmResult:
+    """``run_dcrm`` over every voxel, given ``queried``, its result on the same features for ``query_rows``.
+
+    Reselection treats each query row on its own, so only the rows outside ``query_rows`` are searched and their
+    matches are merged with the queried ones (SATR's last sampled E-step, reused by the final pass).
+    """
+    rows_src, rows_tgt = query_rows
+    with torch.no_grad():
+        forward = reselect(features_src, features_tgt, cues, config, _other_rows(rows_src, len(features_src)))
+        backward = reselect(
+            features_tgt, features_src, cues.reversed(), config, _other_rows(rows_tgt, len(features_tgt))
+        )
+    forward, backward = _merge(queried.forward, forward), _merge(queried.backward, backward)
+    return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
+
+
+def _other_rows(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """(num_rows - R,) int64 ascending: the rows of 0..num_rows-1 not in ``rows`` (R,)."""
+    outside = torch.ones(num_rows, dtype=torch.bool, device=rows.device)
+    outside[rows] = False
+    return torch.nonzero(outside).flatten()
+
+
+def _merge(first: DcrmMatches, second: DcrmMatches) -> DcrmMatches:
+    """The matches of two disjoint sets of query rows as those of their union, by ascending query row."""
+    order = torch.argsort(torch.cat([first.src_rows, second.src_rows]))
+
+    def joined(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.cat([a, b])[order]
+
+    return DcrmMatches(
+        src_rows=joined(first.src_rows, second.src_rows),
+        tgt_rows=joined(first.tgt_rows, second.tgt_rows),
+        ranks=joined(first.ranks, second.ranks),
+        scores=joined(first.scores, second.scores),
+        similarities=joined(first.similarities, second.similarities),
+        candidates=joined(first.candidates, second.candidates),
+        candidate_scores=joined(first.candidate_scores, second.candidate_scores),
+        num_queries=first.num_queries + second.num_queries,
+    )
+
+
 def dcrm(pair: PairInput, config: DcrmConfig, cues: PairCues | None = None) -> DcrmResult:
     """DCRM on the teacher's features of ``pair``; pass ``cues`` to reuse saliency and semantics."""
     return run_dcrm(pair.source.features, pair.target.features, cues or pair_cues(pair, config), config)

@@ -33,7 +33,16 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from pipeline.fcgf import BasicBlockBN, HardestContrastiveConfig
-from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, DcrmResult, PairCues, average_rank, pair_cues, run_dcrm
+from pipeline.labeler.dcrm import (
+    DcrmConfig,
+    DcrmMatches,
+    DcrmResult,
+    PairCues,
+    average_rank,
+    complete_dcrm,
+    pair_cues,
+    run_dcrm,
+)
 from pipeline.labeler.inputs import CloudInput, PairInput
 from pipeline.sparse import CoordinateManager, RowMaps, SparseTensor
 
@@ -395,10 +404,11 @@ def refine_batch(
         if _settled(history[-2], history[-1], config.ar_tolerance):
             converged = True
             break
-    # the final pass over every voxel gives C_tilde (pairs whose E-steps already queried every voxel keep theirs)
+    # the final pass over every voxel gives C_tilde: the last E-step ran on these features, so only the voxels
+    # it did not query are searched (pairs whose E-steps queried every voxel keep theirs)
     start = time.perf_counter()
     results = [
-        result if rows is None else run_dcrm(features_src, features_tgt, cue, dcrm_config)
+        result if rows is None else complete_dcrm(features_src, features_tgt, cue, dcrm_config, result, rows)
         for (features_src, features_tgt), cue, rows, result in zip(
             refined, pair_cue_list, queries, results, strict=True
         )

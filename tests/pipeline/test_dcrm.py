@@ -18,6 +18,7 @@ from pipeline.labeler.dcrm import (
     DcrmConfig,
     PairCues,
     average_rank_gt,
+    complete_dcrm,
     dcrm,
     geometric_saliency,
     inlier_ratio,
@@ -413,6 +414,32 @@ def test_both_directions_cues_reuse_and_proposals(small_archive):
     )
     assert keys == expected and len(src) == len(expected)
     np.testing.assert_allclose(score.numpy(), cues.score(src, tgt).numpy(), rtol=1e-5)
+
+
+def test_completing_a_sampled_pass_equals_the_pass_over_every_voxel(small_archive):
+    """SATR's final pass reuses its last sampled E-step: searching only the other rows and merging gives exactly
+    the matches of the pass over every voxel, with feature_weight's criterion and a threshold that drops rows."""
+    source, target, T_target_source = load_pair(small_archive)
+    pair = build_pair(source, target, OracleSegmenter())
+    pair = clustered_features(pair, T_target_source, saliency_sorted(pair, 0), seed=0)
+    generator = torch.Generator().manual_seed(4)
+    rows = tuple(
+        torch.sort(torch.randperm(n, generator=generator)[: n // 3]).values
+        for n in (pair.source.num_voxels, pair.target.num_voxels)
+    )
+    for config in (DcrmConfig(), DcrmConfig(feature_weight=2.0, similarity_threshold=0.6)):
+        cues = pair_cues(pair, config)
+        features = (pair.source.features, pair.target.features)
+        full = run_dcrm(*features, cues, config)
+        sampled = run_dcrm(*features, cues, config, rows)
+        completed = complete_dcrm(*features, cues, config, sampled, rows)
+        for got, expected in ((completed.forward, full.forward), (completed.backward, full.backward)):
+            assert got.num_queries == expected.num_queries
+            for name in ("src_rows", "tgt_rows", "ranks", "scores", "similarities", "candidates", "candidate_scores"):
+                assert torch.equal(getattr(got, name), getattr(expected, name)), name
+        assert completed.average_rank == full.average_rank
+        if config.similarity_threshold > 0:  # the threshold dropped query rows on both sides of the split
+            assert full.forward.num_matches < pair.source.num_voxels
 
 
 @pytest.mark.slow
