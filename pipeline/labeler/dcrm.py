@@ -376,12 +376,9 @@ def complete_dcrm(
     matches are merged with the queried ones (SATR's last sampled E-step, reused by the final pass).
     """
     rows_src, rows_tgt = query_rows
-    with torch.no_grad():
-        forward = reselect(features_src, features_tgt, cues, config, _other_rows(rows_src, len(features_src)))
-        backward = reselect(
-            features_tgt, features_src, cues.reversed(), config, _other_rows(rows_tgt, len(features_tgt))
-        )
-    forward, backward = _merge(queried.forward, forward), _merge(queried.backward, backward)
+    others = (_other_rows(rows_src, len(features_src)), _other_rows(rows_tgt, len(features_tgt)))
+    rest = run_dcrm(features_src, features_tgt, cues, config, others)
+    forward, backward = _merge(queried.forward, rest.forward), _merge(queried.backward, rest.backward)
     return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
 
 
