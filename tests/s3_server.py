@@ -89,7 +89,11 @@ def upload_tree(local: Path, bucket: str, prefix: str) -> str:
 
 
 class EndpointProxy:
-    """127.0.0.1:``port`` forwarded to 127.0.0.1:``target``; ``stop()`` refuses and drops connections."""
+    """127.0.0.1:``port`` forwarded to 127.0.0.1:``target``; ``stop()`` refuses and drops connections.
+
+    ``cut_after(marker)`` takes the endpoint away at a point of the protocol rather than of time: right after
+    the server's answer to the next PUT whose request line holds ``marker`` has been passed back.
+    """
 
     def __init__(self, port: int, target: int) -> None:
         self.port, self.target = port, target
@@ -97,6 +101,9 @@ class EndpointProxy:
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self.connections = 0
+        self._cut_marker: bytes | None = None
+        self._cut_upstream: socket.socket | None = None  # the connection whose next answer ends the service
+        self._gone = threading.Event()
 
     def start(self) -> None:
         listener = socket.socket()
@@ -115,13 +122,20 @@ class EndpointProxy:
             self._thread.join(timeout=5)
         self._thread = None
 
+    def cut_after(self, marker: bytes) -> threading.Event:
+        """Arm a cut (see the class); the event is set once the endpoint is gone. ``start()`` brings it back."""
+        self._cut_marker, self._cut_upstream = marker, None
+        self._gone = threading.Event()
+        return self._gone
+
     def _serve(self) -> None:
         assert self._listener is not None
         selector = selectors.DefaultSelector()
         self._listener.setblocking(False)
         selector.register(self._listener, selectors.EVENT_READ)
         peers: dict[socket.socket, socket.socket] = {}
-        while self._running.is_set():
+        cut = False
+        while self._running.is_set() and not cut:
             for key, _ in selector.select(timeout=0.1):
                 sock = key.fileobj
                 assert isinstance(sock, socket.socket)
@@ -135,9 +149,13 @@ class EndpointProxy:
                 if data:
                     try:
                         peers[sock].sendall(data)
-                        continue
                     except OSError:
-                        pass
+                        self._close_pair(selector, peers, sock)
+                        continue
+                    cut = self._cut_now(sock, peers[sock], data)
+                    if cut:
+                        break
+                    continue
                 self._close_pair(selector, peers, sock)
         for sock in list(peers):
             self._close_pair(selector, peers, sock)
@@ -145,6 +163,20 @@ class EndpointProxy:
         self._listener.close()
         self._listener = None
         selector.close()
+        if cut:
+            self._running.clear()
+            self._gone.set()
+
+    def _cut_now(self, sender: socket.socket, receiver: socket.socket, data: bytes) -> bool:
+        """Whether ``data`` was the answer to the marked request; on the marked request, watch its connection."""
+        if self._cut_marker is None:
+            return False
+        if sender is self._cut_upstream and not data.startswith(b"HTTP/1.1 100"):  # not an interim "Continue"
+            self._cut_marker = self._cut_upstream = None
+            return True
+        if data.startswith(b"PUT ") and self._cut_marker in data.split(b"\r\n", 1)[0]:
+            self._cut_upstream = receiver
+        return False
 
     def _accept(self, selector: selectors.BaseSelector, peers: dict[socket.socket, socket.socket]) -> None:
         assert self._listener is not None

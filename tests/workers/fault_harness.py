@@ -7,9 +7,10 @@ command per input line and answers one JSON line:
 
     {"scenario": "remove_node" | "kill_actor" | "kill_driver" | "none", "spec": {...JobSpec...}, "job_id": "..."}
 
-Each scenario runs the job, injects its fault once a shard has committed ("none": the test injects its own,
-e.g. an S3 endpoint going away), lets the job finish, and reports
-the shards committed before the fault with their labeling attempts, and the driver's report. EOF or
+Each scenario runs the job, injects its fault once a shard has committed, lets the job finish, and reports
+the shards committed before the fault with their labeling attempts, the store after the job, and the driver's
+report. "none" injects nothing and reports no "before": the test injects its own fault (an S3 endpoint going
+away) and takes that snapshot itself. EOF or
 ``{"quit": true}`` shuts the cluster down.
 """
 
@@ -60,7 +61,6 @@ def main() -> int:
 
 def run_scenario(cluster: Any, workers: list[Any], command: dict[str, Any]) -> dict[str, Any]:
     from schemas.jobs import JobSpec
-    from workers.store import open_store
 
     spec = JobSpec.model_validate(command["spec"])
     job_id, scenario = command["job_id"], command["scenario"]
@@ -69,8 +69,10 @@ def run_scenario(cluster: Any, workers: list[Any], command: dict[str, Any]) -> d
     outcome: dict[str, Any] = {}
     thread = threading.Thread(target=run_in_thread, args=(spec, job_id, outcome))
     thread.start()
-    store = wait_for_commit(spec, thread)
-    before = patiently(lambda: snapshot(store, spec.epoch))
+    if scenario == "none":  # the test injects its own fault and takes its own snapshot of the store then
+        thread.join()
+        return outcome if "error" in outcome else {"after": after_the_job(spec), "report": outcome["report"]}
+    before = snapshot(wait_for_commit(spec, thread), spec.epoch)
     if scenario == "remove_node":
         cluster.remove_node(workers[-1], allow_graceful=False)
     elif scenario == "kill_actor":
@@ -78,23 +80,24 @@ def run_scenario(cluster: Any, workers: list[Any], command: dict[str, Any]) -> d
 
         names = [n for n in ray.util.list_named_actors() if n.startswith(f"caesar-labeler-{job_id}-")]
         ray.kill(ray.get_actor(sorted(names)[0]), no_restart=True)
-    elif scenario != "none":
+    else:
         raise ValueError(f"unknown scenario {scenario!r}")
     thread.join()
     if "error" in outcome:
         return outcome
-    after = patiently(lambda: snapshot(open_store(spec.store), spec.epoch))
-    return {"before": before, "after": after, "report": outcome["report"]}
+    return {"before": before, "after": after_the_job(spec), "report": outcome["report"]}
 
 
-def patiently(read: Any) -> Any:
-    """``read()``, repeated while the bucket is unreachable (a test may have taken its endpoint away)."""
+def after_the_job(spec: Any) -> dict[str, Any]:
+    """The store's snapshot once the job has ended, waiting while its bucket is unreachable (a test may have
+    taken the endpoint away)."""
     from pipeline.objstore import ObjectStoreUnavailableError
+    from workers.store import open_store
 
     deadline = time.monotonic() + COMMIT_WAIT_S
     while True:
         try:
-            return read()
+            return snapshot(open_store(spec.store), spec.epoch)
         except ObjectStoreUnavailableError:
             if time.monotonic() > deadline:
                 raise

@@ -26,8 +26,9 @@ import pytest
 from pipeline import objstore
 from schemas.jobs import JobSpec, PairSelection
 from tests import s3_server
+from tests.workers import fault_harness
 from tests.workers.conftest import make_spec
-from workers.store import StoreNotFoundError, open_store
+from workers.store import open_store
 
 REPLY_TIMEOUT_S = 300.0
 N_PAIRS = 8
@@ -169,31 +170,29 @@ def test_losing_a_worker_node_mid_job_with_archive_and_store_in_a_bucket(harness
     assert len(answer["before"]["committed"]) < N_PAIRS
 
 
-HARNESS_SEES_COMMIT_S = 1.5  # the harness polls the store every 0.05 s
+class Outage(threading.Thread):
+    """Takes the endpoint away right after the job's first commit record has been written and answered (so the
+    job is mid-way, whatever its pace), snapshots the store past the proxy (nothing commits while the endpoint
+    is away), and brings the endpoint back ``seconds`` later."""
 
+    def __init__(self, spec: JobSpec, proxy: s3_server.EndpointProxy, seconds: float) -> None:
+        super().__init__(daemon=True)
+        self.spec, self.proxy, self.seconds = spec, proxy, seconds
+        self.gone = proxy.cut_after(b"/commits/")
+        self.before: dict[str, Any] = {}
+        self.start()
 
-def outage_after_first_commit(spec: JobSpec, proxy: s3_server.EndpointProxy, seconds: float) -> threading.Thread:
-    """A thread that waits for the job's first commit (read past the proxy), then takes the endpoint away."""
+    def run(self) -> None:
+        if not self.gone.wait(timeout=fault_harness.COMMIT_WAIT_S):
+            return
+        self.before = fault_harness.snapshot(open_store(self.spec.store), self.spec.epoch)
+        time.sleep(self.seconds)
+        self.proxy.start()
 
-    def run() -> None:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline:
-            try:
-                if open_store(spec.store).commit_records(spec.epoch):
-                    break
-            except StoreNotFoundError:
-                pass
-            time.sleep(0.05)
-        # the harness sees the commit through the proxy, later than this direct read: give it time to see it,
-        # or it may find the endpoint gone before it saw any commit
-        time.sleep(HARNESS_SEES_COMMIT_S)
-        proxy.stop()
-        time.sleep(seconds)
-        proxy.start()
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    return thread
+    def result(self) -> dict[str, Any]:
+        self.join()
+        assert self.before, "the endpoint never went away: the job wrote no commit record"
+        return self.before
 
 
 @pytest.mark.slow
@@ -201,10 +200,9 @@ def test_the_s3_endpoint_going_away_mid_job_and_coming_back(
     harness: Harness, bucket_archive: str, s3_proxy: s3_server.EndpointProxy
 ) -> None:
     spec = bucket_spec(bucket_archive, bucket_archive.replace("/lidar/kitti", "/labels/outage"), max_retries=8)
-    outage = outage_after_first_commit(spec, s3_proxy, seconds=4.0)
+    outage = Outage(spec, s3_proxy, seconds=4.0)
     answer = harness.run("none", spec, "job-s3-outage")
-    outage.join()
-    check_exactly_once_and_no_relabel(spec, answer)
+    check_exactly_once_and_no_relabel(spec, answer | {"before": outage.result()})
 
 
 @pytest.mark.slow
@@ -212,14 +210,13 @@ def test_an_unreachable_endpoint_fails_the_job_and_a_rerun_resumes(
     harness: Harness, bucket_archive: str, s3_proxy: s3_server.EndpointProxy
 ) -> None:
     spec = bucket_spec(bucket_archive, bucket_archive.replace("/lidar/kitti", "/labels/unreachable"), max_retries=1)
-    outage = outage_after_first_commit(spec, s3_proxy, seconds=45.0)  # longer than every retry
+    outage = Outage(spec, s3_proxy, seconds=45.0)  # longer than every retry
     first = harness.run("none", spec, "job-s3-unreachable")
-    outage.join()
+    before = outage.result()
     assert first["report"]["state"] == "failed"
     error = first["report"]["error"]
     bucket = bucket_archive.split("/")[2]
     assert "ObjectStoreUnavailableError" in error and "failed 3 times" in error and f"s3://{bucket}/" in error, error
-    committed = first["before"]["committed"]
     rerun = harness.run("none", spec, "job-s3-unreachable")  # the same job again, the endpoint back
-    assert rerun["report"]["resumed_shards"] >= len(committed)
-    check_exactly_once_and_no_relabel(spec, rerun | {"before": first["before"]})
+    assert rerun["report"]["resumed_shards"] >= len(before["committed"])
+    check_exactly_once_and_no_relabel(spec, rerun | {"before": before})
