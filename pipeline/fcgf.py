@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from scipy.spatial import cKDTree
 from torch import nn
 
+from pipeline.rows import take_rows
 from pipeline.sparse import (
     CoordinateManager,
     RowMaps,
@@ -228,7 +229,7 @@ def hardest_contrastive_loss(
     pool_src = _sample(len(features_src), config.pool_size, generator).to(device)
     pool_tgt = _sample(len(features_tgt), config.pool_size, generator).to(device)
     anchor_src, anchor_tgt = pairs[:, 0], pairs[:, 1]
-    f_src, f_tgt = features_src[anchor_src], features_tgt[anchor_tgt]
+    f_src, f_tgt = take_rows(features_src, anchor_src), take_rows(features_tgt, anchor_tgt)
     positive = F.relu((f_src - f_tgt).square().sum(dim=1) - config.positive_margin).mean()
     negative_src = _hardest_negative_term(
         f_src, features_tgt[pool_tgt], points_src_in_tgt[anchor_src], points_tgt[pool_tgt], config, zero

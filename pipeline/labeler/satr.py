@@ -44,6 +44,7 @@ from pipeline.labeler.dcrm import (
     run_dcrm,
 )
 from pipeline.labeler.inputs import CloudInput, PairInput
+from pipeline.rows import take_rows
 from pipeline.sparse import CoordinateManager, RowMaps, SparseTensor
 
 
@@ -212,8 +213,8 @@ def rerank_loss(refined_src: torch.Tensor, refined_tgt: torch.Tensor, matches: D
     """
     if not matches.num_matches:
         return refined_src.sum() * 0.0
-    anchors = refined_src[matches.src_rows]  # (S, d)
-    similarity = torch.einsum("sd,skd->sk", anchors, refined_tgt[matches.candidates]) / tau  # (S, K)
+    anchors = take_rows(refined_src, matches.src_rows)  # (S, d)
+    similarity = torch.einsum("sd,skd->sk", anchors, take_rows(refined_tgt, matches.candidates)) / tau  # (S, K)
     selected = similarity.gather(1, (matches.ranks - 1)[:, None])[:, 0]
     return (torch.logsumexp(similarity, dim=1) - selected).mean()
 
@@ -257,7 +258,7 @@ def pseudo_contrastive_loss(
     pool_src = torch.randperm(len(refined_src), generator=generator)[: config.pool_size].to(device)
     pool_tgt = torch.randperm(len(refined_tgt), generator=generator)[: config.pool_size].to(device)
     rows_src, rows_tgt = pairs[:, 0], pairs[:, 1]
-    f_src, f_tgt = refined_src[rows_src], refined_tgt[rows_tgt]
+    f_src, f_tgt = take_rows(refined_src, rows_src), take_rows(refined_tgt, rows_tgt)
     positive = F.relu((f_src - f_tgt).square().sum(dim=1) - config.positive_margin).mean()
     # a source anchor against the target pool, masked around its match; then the other way
     negative_src = _hardest_negative(

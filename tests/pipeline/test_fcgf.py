@@ -117,6 +117,28 @@ def test_loss_matches_a_per_anchor_reference() -> None:
     assert loss.total.item() == pytest.approx(loss.positive.item() + loss.negative.item())
 
 
+def test_the_loss_gradient_is_the_same_on_every_run_on_two_threads() -> None:
+    """Anchors repeat (a voxel in several pairs); their gradients are summed in a fixed order (``pipeline.rows``)."""
+    rng = np.random.default_rng(4)
+    p_tgt = rng.uniform(0, 20, (3000, 3))
+    p_src = p_tgt + rng.normal(0, 0.05, (3000, 3))
+    pairs = torch.from_numpy(rng.integers(0, 1000, (8192, 2)))
+    config = HardestContrastiveConfig(num_positive_pairs=8192, pool_size=512)
+    points = (torch.from_numpy(p_src), torch.from_numpy(p_tgt))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(4):
+            features = torch.from_numpy(np.random.default_rng(5).normal(size=(3000, 32))).float().requires_grad_()
+            generator = torch.Generator().manual_seed(0)
+            loss = hardest_contrastive_loss(features, features, *points, pairs, config, generator)
+            grads.append(torch.autograd.grad(loss.total, [features])[0])
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(grads[0], other) for other in grads[1:])
+
+
 def test_loss_is_safe_without_pairs_or_negatives() -> None:
     features = torch.randn(20, 8, requires_grad=True)
     points = torch.zeros(20, 3)

@@ -220,6 +220,26 @@ def test_two_calls_with_the_same_seed_agree_and_another_seed_differs(noisy_pair)
     assert not torch.equal(first.features_src, other.features_src)
 
 
+def test_two_calls_agree_on_two_torch_threads(noisy_pair):
+    """The losses' row gathers backpropagate in a fixed order (``pipeline.rows``): with x[index], whose gradient
+    sums a repeated row in a varying order on more than one thread, the same call gave other EM iterations."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        config = SatrConfig(max_iterations=2, steps_per_iteration=3)
+        runs = [
+            refine_batch([noisy_pair] * 2, config, DcrmConfig(), torch.Generator().manual_seed(4)) for _ in range(3)
+        ]
+    finally:
+        torch.set_num_threads(threads)
+    first = runs[0]
+    for again in runs[1:]:
+        assert again.losses == first.losses and again.ar_history == first.ar_history
+        for mine, theirs in zip(first.pairs, again.pairs, strict=True):
+            assert torch.equal(mine.features_src, theirs.features_src)
+            assert torch.equal(mine.dcrm.forward.tgt_rows, theirs.dcrm.forward.tgt_rows)
+
+
 def test_disabled_satr_is_dcrm_on_the_teacher(noisy_pair):
     result = refine_batch([noisy_pair], SatrConfig(enabled=False), DcrmConfig(), torch.Generator().manual_seed(0))
     (pair_result,) = result.pairs
