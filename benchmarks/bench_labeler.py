@@ -180,8 +180,9 @@ def archive_root(tmp: Path, root: str | None) -> Path:
     return tmp / "kitti"
 
 
-def fill_cache(common: dict[str, Any], cache_root: Path) -> str:
-    """The scan cache of every scan the rows read, filled before the rows (steady state: a warm cache)."""
+def fill_cache(common: dict[str, Any], cache_root: Path) -> tuple[str, int]:
+    """The scan cache of every scan the rows read, filled before the rows (steady state: a warm cache); returns
+    its root and the number of pairs (fewer than ``--pairs`` where the archive has fewer)."""
     from pipeline.labeler.runner import build_teacher
 
     archive, pairs = bench_pairs(common)
@@ -193,7 +194,7 @@ def fill_cache(common: dict[str, Any], cache_root: Path) -> str:
     distances = [p.distance_m for p in pairs if p.distance_m is not None]
     print(f"{len(pairs)} pairs: I {min(intervals)}..{max(intervals)} (median {np.median(intervals):.0f}), "
           f"{min(distances):.1f}..{max(distances):.1f} m apart (median {np.median(distances):.1f})")  # fmt: skip
-    return str(cache_root)
+    return str(cache_root), len(pairs)
 
 
 STAGES = ("segment", "describe", "dcrm", "satr", "rls", "select")
@@ -244,7 +245,7 @@ def main() -> None:
         common = {"root": str(root), "layout": args.layout, "pairs": args.pairs, "i_max": args.i_max,
                   "teacher": args.teacher, "segmenter_checkpoint": args.segmenter_checkpoint,
                   "threads": args.threads}  # fmt: skip
-        warm_cache = fill_cache(common, Path(args.cache) if args.cache else Path(tmp) / "cache")
+        warm_cache, num_pairs = fill_cache(common, Path(args.cache) if args.cache else Path(tmp) / "cache")
         # the DCRM setting of every CAESAR row, each distinct one measured once
         dcrm_of, distinct = {}, {}
         for name, (labeler, options) in table.items():
@@ -256,7 +257,7 @@ def main() -> None:
         shares = in_fresh_process(pick_shares, common | {"cache": warm_cache, "dcrm": distinct}) if distinct else {}
         teacher = args.teacher or "small random init"
         semantics = args.segmenter_checkpoint or "oracle"
-        title = (f"{args.pairs} pairs of {root} ({args.layout}), I <= {args.i_max}, teacher: {teacher}, "
+        title = (f"{num_pairs} pairs of {root} ({args.layout}), I <= {args.i_max}, teacher: {teacher}, "
                  f"F_sem: {semantics}, {args.threads} threads")  # fmt: skip
         print(f"\n{title}\n{HEADER}", flush=True)
         results, lines = {}, []
