@@ -8,20 +8,14 @@ from __future__ import annotations
 
 import torch
 
-from pipeline.labeler.knn_cpu import top_rows_cpu
+from pipeline.labeler.knn_cpu import RunningTop
 
 # query rows per matmul: 256 x 20k float32 similarities (20 MB) stay in cache for topk; 4096-row blocks (320 MB)
 # made matmul + top-5 about 1.7x slower on this project's CPU machine (one thread, 20k x 20k, d = 32)
 DEFAULT_CHUNK = 256
-
-
-def _top(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(values, indices) of the top k of every row of block, descending, ties by ascending index on the CPU."""
-    if block.device.type == "cpu" and block.dtype == torch.float32:
-        return top_rows_cpu(block, k)
-    # the nearest neighbour alone by max: 1.6x faster than topk (20k x 28k here), the first of equal maxima
-    top = torch.max(block, dim=1, keepdim=True) if k == 1 else torch.topk(block, k, dim=1)
-    return top.values, top.indices
+# keys per block on the CPU: a 256 x 4096 float32 block (4 MB) is still in cache when the selection reads what the
+# matmul wrote; 1.4x (two threads) to 1.6x (one) faster than whole rows of 28.7k keys, with the same results
+KEY_BLOCK = 4096
 
 
 def feature_topk(
@@ -29,18 +23,40 @@ def feature_topk(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The k most similar keys of every query by dot product (cosine for L2-normalised features).
 
-    queries (A, d), keys (B, d) -> (similarities (A, k) descending, indices (A, k) int64 into keys).
+    queries (A, d), keys (B, d) -> (similarities (A, k) descending, indices (A, k) int64 into keys); on the CPU in
+    float32, ties by ascending index.
     """
     if k > len(keys):
         raise ValueError(f"top-{k} needs at least {k} keys, got {len(keys)}")
+    if not len(queries):
+        return queries.new_zeros((0, k)), torch.zeros((0, k), dtype=torch.int64, device=queries.device)
+    on_cpu = queries.device.type == "cpu" and queries.dtype == keys.dtype == torch.float32
     sims, idx = [], []
     for first in range(0, len(queries), chunk):
-        values, indices = _top(queries[first : first + chunk] @ keys.T, k)  # (chunk, B) -> (chunk, k)
+        rows = queries[first : first + chunk]
+        values, indices = _top_cpu(rows, keys, k) if on_cpu else _top(rows @ keys.T, k)  # (chunk, k)
         sims.append(values)
         idx.append(indices)
-    if not sims:
-        return queries.new_zeros((0, k)), torch.zeros((0, k), dtype=torch.int64, device=queries.device)
     return torch.cat(sims), torch.cat(idx)
+
+
+def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The top k of rows @ keys.T (float32, CPU), ``KEY_BLOCK`` keys at a time."""
+    width = min(KEY_BLOCK, len(keys))
+    top, buffer = RunningTop(len(rows), k, width), rows.new_empty(len(rows) * width)
+    for first in range(0, len(keys), width):
+        part = keys[first : first + width]
+        block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
+        top.merge(torch.mm(rows, part.T, out=block), first)
+    return top.result()
+
+
+def _top(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(values, indices) of the top k of every row of block, descending (devices other than the CPU, dtypes other
+    than float32)."""
+    # the nearest neighbour alone by max: 1.6x faster than topk (20k x 28k here), the first of equal maxima
+    top = torch.max(block, dim=1, keepdim=True) if k == 1 else torch.topk(block, k, dim=1)
+    return top.values, top.indices
 
 
 def mutual_mask(nn_src_to_tgt: torch.Tensor, nn_tgt_to_src: torch.Tensor) -> torch.Tensor:

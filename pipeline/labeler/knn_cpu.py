@@ -6,7 +6,9 @@ scanned, inserting into a sorted list of k: about 0.5 ns per entry against ``tor
 11.5k keys, one thread on this project's machine), about a third of the matmul that makes the block.
 
 Order: descending similarity, ties by ascending index (the first key of equal similarities first). The
-similarities are the blocks' own values (torch's matmul), so they equal ``torch.topk``'s exactly.
+similarities are the blocks' own values (torch's matmul), so they equal ``torch.topk``'s exactly. A row's keys may
+come in several blocks (``RunningTop``): the block that the matmul has just written is still in cache when the
+selection reads it.
 """
 
 from __future__ import annotations
@@ -25,26 +27,25 @@ _FAST = {"nsz", "reassoc", "arcp", "contract"}
 
 
 @partial(Kernel, fastmath=_FAST)
-def _top_rows(block, k, values, indices):
-    """values, indices (R, k): the top k of every row of block (R, B) float32, B >= k."""
+def _merge_top_rows(block, first_column, maxima, values, indices):
+    """Merge block (R, W) float32, the keys first_column .. first_column + W - 1 of R rows, into their running
+    top k values, indices (R, k) (empty places: -inf and -1); maxima (>= R, W // GROUP) is scratch."""
     rows, width = block.shape
-    groups = width // GROUP
+    groups, k = width // GROUP, values.shape[1]
     for r in prange(rows):
-        row, best, where = block[r], values[r], indices[r]
-        maxima = np.empty(groups, dtype=np.float32)
+        row, best, where, top = block[r], values[r], indices[r], maxima[r]
         for g in range(groups):  # vectorised: no branch inside
             m = row[g * GROUP]
             for c in range(1, GROUP):
                 x = row[g * GROUP + c]
                 m = x if x > m else m
-            maxima[g] = m
-        for j in range(k):
-            best[j] = -np.inf
-            where[j] = -1
-        threshold = np.float32(-np.inf)
+            top[g] = m
         filled = 0
+        for j in range(k):
+            filled += where[j] >= 0
+        threshold = best[k - 1]
         for g in range(groups + 1):
-            if g < groups and maxima[g] <= threshold and filled == k:
+            if g < groups and top[g] <= threshold and filled == k:
                 continue
             for c in range(g * GROUP, min((g + 1) * GROUP, width)):
                 x = row[c]
@@ -55,15 +56,31 @@ def _top_rows(block, k, values, indices):
                         where[p] = where[p - 1]
                         p -= 1
                     best[p] = x
-                    where[p] = c
+                    where[p] = c + first_column
                     filled = min(filled + 1, k)
                     threshold = best[k - 1]
 
 
+class RunningTop:
+    """The top k of R rows whose keys come block by block, in ascending key order (so ties still keep the first
+    key): ``merge`` each block, then ``result``."""
+
+    def __init__(self, rows: int, k: int, max_width: int) -> None:
+        self.values = np.full((rows, k), -np.inf, dtype=np.float32)
+        self.indices = np.full((rows, k), -1, dtype=np.int64)
+        self._maxima = np.empty((rows, max(max_width // GROUP, 1)), dtype=np.float32)
+
+    def merge(self, block: torch.Tensor, first_column: int) -> None:
+        """block (R, W <= max_width) float32 CPU: the similarities of keys first_column .. first_column + W - 1."""
+        _merge_top_rows(block.contiguous().numpy(), first_column, self._maxima, self.values, self.indices)
+
+    def result(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(values (R, k) float32 descending, indices (R, k) int64)."""
+        return torch.from_numpy(self.values), torch.from_numpy(self.indices)
+
+
 def top_rows_cpu(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(values (R, k) float32 descending, indices (R, k) int64) of a CPU float32 block (R, B), B >= k."""
-    array = block.contiguous().numpy()
-    values = np.empty((len(array), k), dtype=np.float32)
-    indices = np.empty((len(array), k), dtype=np.int64)
-    _top_rows(array, k, values, indices)
-    return torch.from_numpy(values), torch.from_numpy(indices)
+    top = RunningTop(len(block), k, block.shape[1])
+    top.merge(block, 0)
+    return top.result()

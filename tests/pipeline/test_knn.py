@@ -7,6 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from pipeline.labeler import knn
 from pipeline.labeler.knn import feature_topk
 from pipeline.labeler.knn_cpu import GROUP, top_rows_cpu
 
@@ -72,3 +73,18 @@ def test_the_kernel_path_of_feature_topk_equals_the_torch_path() -> None:
         feature_topk(queries, keys[:4], 5)
     empty_values, empty_indices = feature_topk(queries[:0], keys, 5)
     assert empty_values.shape == (0, 5) and empty_indices.shape == (0, 5)
+
+
+@pytest.mark.parametrize("block", [37, GROUP, 100])
+def test_keys_in_several_blocks_give_the_top_k_over_all_of_them(block: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Small integer features: every similarity is exact whatever the matmul's order, and ties are many, also
+    across blocks; the first key of equal similarities stays first."""
+    monkeypatch.setattr(knn, "KEY_BLOCK", block)
+    generator = torch.Generator().manual_seed(block)
+    queries = torch.randint(-3, 4, (300, 8), generator=generator).float()
+    keys = torch.randint(-3, 4, (1000, 8), generator=generator).float()
+    for k in (1, 5):
+        values, indices = feature_topk(queries, keys, k, chunk=128)
+        expected_values, expected_indices = stable_top((queries.double() @ keys.double().T).numpy(), k)
+        np.testing.assert_array_equal(indices.numpy(), expected_indices)
+        np.testing.assert_array_equal(values.numpy(), expected_values)
