@@ -31,7 +31,12 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.labeler.knn import feature_topk, mutual_mask
-from pipeline.labeler.sc2pcr_cpu import compatibility_cpu, consensus_counts_cpu, second_order_sparse_cpu
+from pipeline.labeler.sc2pcr_cpu import (
+    compatibility_cpu,
+    consensus_counts_cpu,
+    second_order_sparse_cpu,
+    thread_buffers,
+)
 from pipeline.registration import Features, RansacConfig, RegistrationResult
 
 _BLOCK_ELEMENTS = 1 << 21  # float32 entries per block of the N x N first-order work (8 MB)
@@ -139,13 +144,16 @@ def compatibility(
     near_radius_m: float = 0.0,
     block_rows: int | None = None,
     fused: bool | None = None,
+    reuse: bool = False,
 ) -> Compatibility:
     """SC, hard and hard_tight of correspondences src[i] <-> tgt[i], (N, 3) each, and the source pairs closer
     than ``near_radius_m`` (the seeds' NMS neighbourhoods, taken from the same source distances).
 
     Float32 on centred coordinates. ``fused`` (default: on the CPU) is one numba pass over the pairs
     (``sc2pcr_cpu``); otherwise torch in blocks of ``block_rows`` rows (default: about 2 M entries per
-    block), each block's distances and length differences computed once for all four outputs.
+    block), each block's distances and length differences computed once for all four outputs. ``reuse``: the
+    fused pass writes the (N, N) outputs into this thread's reusable memory (``sc2pcr_cpu.PairBuffers``), valid
+    until the next such call.
     """
     src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
     tgt32 = (tgt - tgt.mean(dim=0)).float()
@@ -153,7 +161,7 @@ def compatibility(
     if fused is None:
         fused = device.type == "cpu"
     if fused:
-        return Compatibility(*compatibility_cpu(src32, tgt32, d, near_radius_m))
+        return Compatibility(*compatibility_cpu(src32, tgt32, d, near_radius_m, thread_buffers() if reuse else None))
     src_t, tgt_t = src32.T.contiguous(), tgt32.T.contiguous()
     sc = torch.empty((n, n), dtype=torch.float32, device=device)
     hard = torch.empty((n, n), dtype=torch.bool, device=device)
@@ -291,7 +299,7 @@ def generate_hypotheses(
     used = _subsample(len(src), config.max_correspondences, weights, generator, src.device)
     p, q = src[used].float(), tgt[used].float()
     n, d = len(p), config.compatibility_m
-    compat = compatibility(p, q, d, config.nms_radius_m)
+    compat = compatibility(p, q, d, config.nms_radius_m, reuse=True)  # used within this call only
     # seeds: confident (leading eigenvector of SC) and spread out (NMS in the source)
     confidence = leading_eigenvector(compat.sc, config.power_iterations)
     seeds = pick_seeds(confidence, compat.source_near, max(1, int(n * config.seed_ratio)))

@@ -14,6 +14,8 @@ Threads: torch's; one thread runs the loops' serial builds (``pipeline.labeler.k
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import torch
 from numba import njit, prange
@@ -133,18 +135,55 @@ def consensus_counts_cpu(
     return torch.from_numpy(counts), torch.from_numpy(weighted)
 
 
+class PairBuffers:
+    """Reusable memory for ``compatibility_cpu``'s three (N, N) outputs (384 MB at N = 8000), grown as needed.
+
+    Fresh arrays of that size fault in their pages on every call, and with transparent huge pages (numpy asks
+    for them) the kernel may compact memory first: measured at 2 threads, the fused pass into fresh arrays took
+    55-145 ms and up to 1.1 s on a first call, into reused ones 37 ms. What a call computed into the buffers is
+    valid until the next call with them.
+    """
+
+    def __init__(self) -> None:
+        self._capacity = 0  # entries of each buffer
+        self._sc = np.empty(0, dtype=np.float32)
+        self._hard = self._tight = np.empty(0, dtype=np.bool_)
+
+    def take(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(sc float32, hard bool, tight bool), (n, n) each, over the buffers' memory."""
+        if self._capacity < n * n:
+            self._capacity = n * n
+            self._sc = np.empty(n * n, dtype=np.float32)
+            self._hard, self._tight = np.empty(n * n, dtype=np.bool_), np.empty(n * n, dtype=np.bool_)
+        size = n * n
+        return self._sc[:size].reshape(n, n), self._hard[:size].reshape(n, n), self._tight[:size].reshape(n, n)
+
+
+_THREAD_BUFFERS = threading.local()
+
+
+def thread_buffers() -> PairBuffers:
+    """This thread's ``PairBuffers`` (one per thread, so that concurrent labelers never share them)."""
+    if not hasattr(_THREAD_BUFFERS, "buffers"):
+        _THREAD_BUFFERS.buffers = PairBuffers()
+    buffers: PairBuffers = _THREAD_BUFFERS.buffers
+    return buffers
+
+
 def compatibility_cpu(
-    src32: torch.Tensor, tgt32: torch.Tensor, d: float, near_radius_m: float
+    src32: torch.Tensor, tgt32: torch.Tensor, d: float, near_radius_m: float, buffers: PairBuffers | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(sc (N, N) float32, hard (N, N) bool, hard_tight (N, N) bool, source_near (E, 2) int64) of centred
-    float32 CPU coordinates src32, tgt32 (N, 3); source_near lists (i, j), i != j, in row-major order.
+    float32 CPU coordinates src32, tgt32 (N, 3); source_near lists (i, j), i != j, in row-major order. The (N, N)
+    outputs are fresh arrays, or views of ``buffers`` (valid until their next use).
     """
     sx, sy, sz = _axes(src32.numpy())
     tx, ty, tz = _axes(tgt32.numpy())
     n = len(src32)
-    sc = np.empty((n, n), dtype=np.float32)
-    hard = np.empty((n, n), dtype=np.bool_)
-    tight = np.empty((n, n), dtype=np.bool_)
+    if buffers is None:
+        sc, hard, tight = (np.empty((n, n), dtype=t) for t in (np.float32, np.bool_, np.bool_))
+    else:
+        sc, hard, tight = buffers.take(n)
     near_count = np.zeros(n, dtype=np.int64)
     _fill(sx, sy, sz, tx, ty, tz, float(d), float(near_radius_m), sc, hard, tight, near_count)
     offsets = np.concatenate([[0], np.cumsum(near_count)[:-1]]).astype(np.int64)

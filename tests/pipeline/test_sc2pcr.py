@@ -180,6 +180,17 @@ def test_the_serial_and_threaded_kernels_give_the_same_result():
         assert all(torch.equal(serial, other) for other in threaded)
 
 
+def test_the_reused_buffers_give_the_fresh_arrays_results():
+    """Growing (300 -> 500 rows) and shrinking (500 -> 200) the thread's buffers: each call equals a fresh one."""
+    rng = np.random.default_rng(17)
+    for n in (300, 500, 200):
+        p, q = _as_torch(*_planted(rng, n, 0.5)[:2])
+        fresh, reused = compatibility(p, q, 0.6, 0.5), compatibility(p, q, 0.6, 0.5, reuse=True)
+        for name in ("sc", "hard", "hard_tight", "source_near"):
+            assert torch.equal(getattr(fresh, name), getattr(reused, name)), name
+        assert reused.sc.shape == (n, n)
+
+
 @pytest.mark.parametrize("sparse", [True, False], ids=["bit-packed", "int8"])
 def test_second_order_compatibility_matches_numpy(sparse):
     rng = np.random.default_rng(4)
