@@ -14,7 +14,7 @@ from pipeline.labeler.knn_cpu import RunningTop
 # made matmul + top-5 about 1.7x slower on this project's CPU machine (one thread, 20k x 20k, d = 32)
 DEFAULT_CHUNK = 256
 # keys per block on the CPU: a 256 x 4096 float32 block (4 MB) is still in cache when the selection reads what the
-# matmul wrote; 1.4x (two threads) to 1.6x (one) faster than whole rows of 28.7k keys, with the same results
+# matmul wrote; 1.4x faster at two threads (1.1-1.6x at one, noisy) than whole rows of 28.7k keys, same results
 KEY_BLOCK = 4096
 
 
