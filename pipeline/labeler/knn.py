@@ -31,19 +31,22 @@ def feature_topk(
     if not len(queries):
         return queries.new_zeros((0, k)), torch.zeros((0, k), dtype=torch.int64, device=queries.device)
     on_cpu = queries.device.type == "cpu" and queries.dtype == keys.dtype == torch.float32
+    width = min(KEY_BLOCK, len(keys))
+    buffer = queries.new_empty(min(chunk, len(queries)) * width) if on_cpu else None  # every block's similarities
     sims, idx = [], []
     for first in range(0, len(queries), chunk):
         rows = queries[first : first + chunk]
-        values, indices = _top_cpu(rows, keys, k) if on_cpu else _top(rows @ keys.T, k)  # (chunk, k)
+        values, indices = _top(rows @ keys.T, k) if buffer is None else _top_cpu(rows, keys, k, buffer)  # (chunk, k)
         sims.append(values)
         idx.append(indices)
     return torch.cat(sims), torch.cat(idx)
 
 
-def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The top k of rows @ keys.T (float32, CPU), ``KEY_BLOCK`` keys at a time."""
+def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int, buffer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The top k of rows @ keys.T (float32, CPU), ``KEY_BLOCK`` keys at a time, each block written into ``buffer``
+    (at least len(rows) x KEY_BLOCK entries)."""
     width = min(KEY_BLOCK, len(keys))
-    top, buffer = RunningTop(len(rows), k, width), rows.new_empty(len(rows) * width)
+    top = RunningTop(len(rows), k, width)
     for first in range(0, len(keys), width):
         part = keys[first : first + width]
         block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
