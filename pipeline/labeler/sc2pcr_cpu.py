@@ -145,18 +145,14 @@ class PairBuffers:
     """
 
     def __init__(self) -> None:
-        self._capacity = 0  # entries of each buffer
-        self._sc = np.empty(0, dtype=np.float32)
-        self._hard = self._tight = np.empty(0, dtype=np.bool_)
+        self._buffers = tuple(np.empty(0, dtype=t) for t in (np.float32, np.bool_, np.bool_))
 
     def take(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(sc float32, hard bool, tight bool), (n, n) each, over the buffers' memory."""
-        if self._capacity < n * n:
-            self._capacity = n * n
-            self._sc = np.empty(n * n, dtype=np.float32)
-            self._hard, self._tight = np.empty(n * n, dtype=np.bool_), np.empty(n * n, dtype=np.bool_)
-        size = n * n
-        return self._sc[:size].reshape(n, n), self._hard[:size].reshape(n, n), self._tight[:size].reshape(n, n)
+        if self._buffers[0].size < n * n:
+            self._buffers = tuple(np.empty(n * n, dtype=b.dtype) for b in self._buffers)
+        sc, hard, tight = (b[: n * n].reshape(n, n) for b in self._buffers)
+        return sc, hard, tight
 
 
 _THREAD_BUFFERS = threading.local()
