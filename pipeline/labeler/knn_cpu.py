@@ -77,10 +77,3 @@ class RunningTop:
     def result(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(values (R, k) float32 descending, indices (R, k) int64)."""
         return torch.from_numpy(self.values), torch.from_numpy(self.indices)
-
-
-def top_rows_cpu(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(values (R, k) float32 descending, indices (R, k) int64) of a CPU float32 block (R, B), B >= k."""
-    top = RunningTop(len(block), k, block.shape[1])
-    top.merge(block, 0)
-    return top.result()

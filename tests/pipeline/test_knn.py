@@ -9,7 +9,14 @@ import torch.nn.functional as F
 
 from pipeline.labeler import knn
 from pipeline.labeler.knn import feature_topk
-from pipeline.labeler.knn_cpu import GROUP, top_rows_cpu
+from pipeline.labeler.knn_cpu import GROUP, RunningTop
+
+
+def top_rows_cpu(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The kernel on one block holding every key of its rows."""
+    top = RunningTop(len(block), k, block.shape[1])
+    top.merge(block, 0)
+    return top.result()
 
 
 def stable_top(block: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
