@@ -170,13 +170,26 @@ class SatrModule(nn.Module):
         """
         if features_sem is None or manager is None:
             raise ValueError("the residual extractor needs features_sem and the voxel coordinates")
-
-        def latent(index: torch.Tensor | slice) -> torch.Tensor:  # the shared latent space (S, width)
-            return self.w_sem(features_sem[index]) - self.w_geo(features_geo[index])
-
         if rows is None:
-            return self.w_out(self.f_psi(SparseTensor(latent(slice(None)), 1, manager)).features)
-        return self.w_out(self.f_psi.forward_rows(latent, manager, rows, maps))
+            return self.w_out(self.f_psi(SparseTensor(self.latent(features_sem, features_geo), 1, manager)).features)
+        maps = maps or self.f_psi.row_maps(manager, rows)
+        return self.residual_rows(features_sem[maps[0]], features_geo[maps[0]], manager, rows, maps)
+
+    def residual_rows(
+        self,
+        inputs_sem: torch.Tensor,
+        inputs_geo: torch.Tensor,
+        manager: CoordinateManager,
+        rows: torch.Tensor,
+        maps: RowMaps,
+    ) -> torch.Tensor:
+        """h_g (R, d_geo) at the voxels ``rows``, from F_sem (S, d_sem) and F_geo (S, d_geo) already taken at the
+        block's input rows ``maps[0]`` (S,) (an M-step takes them once for all its SGD steps)."""
+        return self.w_out(self.f_psi.forward_rows(lambda _: self.latent(inputs_sem, inputs_geo), manager, rows, maps))
+
+    def latent(self, features_sem: torch.Tensor, features_geo: torch.Tensor) -> torch.Tensor:
+        """The shared latent space F_sem W_sem - F_geo W_geo, row by row: (S, width)."""
+        return self.w_sem(features_sem) - self.w_geo(features_geo)
 
     def refine(self, features_geo: torch.Tensor, h_g: torch.Tensor | None) -> torch.Tensor:
         """F_refined = h_r + f_omega(h_r), h_r = F_geo + tanh(alpha) sg(h_g) (eq. low), row by row (R, d_geo)."""
@@ -384,10 +397,10 @@ def refine_batch(
         start = time.perf_counter()
         reconstruction_rows = _reconstruction_sample(stacked, config.reconstruction_sample, generator)
         training = [_training_subset(result, config.training_queries, generator) for result in results]
-        step = _step_rows(module, stacked, training, reconstruction_rows, config)
+        step = _step_rows(module, stacked, training, h_g, reconstruction_rows, config)
         for _ in range(config.steps_per_iteration):
             optimiser.zero_grad(set_to_none=True)
-            loss = _satr_loss(module, stacked, step, h_g, config, generator)
+            loss = _satr_loss(module, stacked, step, config, generator)
             loss.backward()
             optimiser.step()
             schedule.step()
@@ -556,20 +569,35 @@ class _StepRows:
 
     results: Sequence[DcrmResult]  # the training subsets of C_hat, one per pair, in the rows of each cloud
     rows: torch.Tensor  # (R,) ascending stacked rows the refiner runs on
+    refiner_inputs: tuple[torch.Tensor, torch.Tensor | None]  # F_geo (R, d_geo) and the E-step's h_g at ``rows``
     matches: tuple[tuple[DcrmMatches, DcrmMatches], ...]  # ('rerank') per pair, both directions in rows of ``rows``
     cloud_rows: tuple[slice, ...]  # per cloud, its part of ``rows`` (ascending rows: a contiguous part)
-    reconstruction_rows: torch.Tensor | None  # (S,) ascending stacked rows of L_rec; None: every voxel
-    reconstruction_maps: RowMaps | None  # f_psi's kernel maps restricted to them
     reconstruction_clouds: tuple[slice, ...]  # per cloud, its part of the L_rec rows
+    # F_geo (S, d_geo) and F_sem (S, d_sem) at the L_rec rows; None without the residual extractor
+    reconstruction_inputs: tuple[torch.Tensor, torch.Tensor] | None
+    reconstruction_block: _BlockRows | None  # f_psi restricted to the L_rec rows; None: L_rec on every voxel
+
+
+@dataclass(frozen=True, eq=False)
+class _BlockRows:
+    """Phi_g's sparse block restricted to rows: its kernel maps and its inputs at the maps' input rows."""
+
+    manager: CoordinateManager
+    rows: torch.Tensor  # (S,) ascending stacked output rows
+    maps: RowMaps  # ``BasicBlockBN.row_maps`` at ``rows``
+    inputs_sem: torch.Tensor  # (S_in, d_sem) F_sem at maps[0]
+    inputs_geo: torch.Tensor  # (S_in, d_geo) F_geo at maps[0]
 
 
 def _step_rows(
     module: SatrModule,
     stacked: _Stacked,
     results: Sequence[DcrmResult],
+    h_g: torch.Tensor | None,
     reconstruction_rows: torch.Tensor | None,
     config: SatrConfig,
 ) -> _StepRows:
+    """The M-step's rows and everything the losses read at them that its SGD steps do not change, taken once."""
     rows = _rows_read(stacked, results, config)
     lookup = torch.full((stacked.num_voxels,), -1, dtype=torch.int64, device=rows.device)
     lookup[rows] = torch.arange(len(rows), device=rows.device)
@@ -582,15 +610,20 @@ def _step_rows(
             backward = replace(result.backward, src_rows=lookup[result.backward.src_rows + first_tgt],
                                candidates=lookup[result.backward.candidates + first_src])  # fmt: skip
             matches.append((forward, backward))
-    maps = None
-    if reconstruction_rows is not None and module.has_residual and stacked.manager is not None:
-        maps = module.f_psi.row_maps(stacked.manager, reconstruction_rows)
     sampled = reconstruction_rows
     if sampled is None:
         sampled = torch.arange(stacked.num_voxels, device=rows.device)
+    reconstruction_inputs = block = None
+    if module.has_residual and stacked.features_sem is not None and stacked.manager is not None:
+        reconstruction_inputs = (stacked.features_geo[sampled], stacked.features_sem[sampled])
+        if reconstruction_rows is not None:
+            maps = module.f_psi.row_maps(stacked.manager, reconstruction_rows)
+            block = _BlockRows(stacked.manager, reconstruction_rows, maps, stacked.features_sem[maps[0]],
+                               stacked.features_geo[maps[0]])  # fmt: skip
+    refiner_inputs = (stacked.features_geo[rows], None if h_g is None else h_g[rows])
     return _StepRows(
-        results, rows, tuple(matches), _cloud_slices(rows, stacked), reconstruction_rows, maps,
-        _cloud_slices(sampled, stacked),
+        results, rows, refiner_inputs, tuple(matches), _cloud_slices(rows, stacked), _cloud_slices(sampled, stacked),
+        reconstruction_inputs, block,
     )  # fmt: skip
 
 
@@ -604,7 +637,6 @@ def _satr_loss(
     module: SatrModule,
     stacked: _Stacked,
     step: _StepRows,
-    h_g: torch.Tensor | None,
     config: SatrConfig,
     generator: torch.Generator,
 ) -> torch.Tensor:
@@ -612,10 +644,10 @@ def _satr_loss(
 
     The refiner runs on the rows the losses read (``step.rows``): the queries of C_hat and their candidate sets
     (every voxel for the 'reg' loss, which samples its own pool); R_P and R_Q are the volume of those rows of each
-    cloud; L_rec is taken on ``step.reconstruction_rows``. ``h_g`` (N, d_geo) is the E-step's, read by the refiner.
+    cloud; L_rec on the rows of ``step.reconstruction_block`` (every voxel without one). The refiner reads the
+    E-step's h_g.
     """
-    rows = step.rows
-    unit = F.normalize(module.refine(stacked.features_geo[rows], None if h_g is None else h_g[rows]), dim=1)
+    unit = F.normalize(module.refine(*step.refiner_inputs), dim=1)
     total = unit.new_zeros(())
     for index, result in enumerate(step.results):
         if config.loss == "rerank":
@@ -636,18 +668,17 @@ def _satr_loss(
         if config.use_volume_regulariser:
             for cloud in (2 * index, 2 * index + 1):
                 total = total + volume_regulariser(unit[step.cloud_rows[cloud]], config.gamma, config.eps)
-    if module.has_residual and stacked.features_sem is not None:
+    if step.reconstruction_inputs is not None:
         # L_rec^P + L_rec^Q of every pair on the sampled rows; the division below makes it a mean over pairs
-        sampled = step.reconstruction_rows
-        h_sample = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager, sampled,
-                                   step.reconstruction_maps)  # fmt: skip
-        if sampled is None:
-            sampled = torch.arange(stacked.num_voxels, device=h_sample.device)
-        reconstructed = module.reconstruct(stacked.features_geo[sampled], h_sample)
-        per_cloud = [
-            reconstruction_loss(stacked.features_sem[sampled[part]], reconstructed[part])
-            for part in step.reconstruction_clouds
-        ]
+        sampled_geo, sampled_sem = step.reconstruction_inputs
+        block = step.reconstruction_block
+        if block is None:
+            h_sample = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager)
+        else:
+            h_sample = module.residual_rows(block.inputs_sem, block.inputs_geo, block.manager, block.rows, block.maps)
+        reconstructed = module.reconstruct(sampled_geo, h_sample)
+        parts = step.reconstruction_clouds
+        per_cloud = [reconstruction_loss(sampled_sem[part], reconstructed[part]) for part in parts]
         total = total + torch.stack(per_cloud).sum()
     return total / len(step.results)
 
