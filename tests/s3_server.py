@@ -128,6 +128,10 @@ class EndpointProxy:
         self._gone = threading.Event()
         return self._gone
 
+    def disarm(self) -> None:
+        """Forget an armed cut that has not happened (its job wrote no marked request)."""
+        self._cut_marker = self._cut_upstream = None
+
     def _serve(self) -> None:
         assert self._listener is not None
         selector = selectors.DefaultSelector()

@@ -173,23 +173,30 @@ def test_losing_a_worker_node_mid_job_with_archive_and_store_in_a_bucket(harness
 class Outage(threading.Thread):
     """Takes the endpoint away right after the job's first commit record has been written and answered (so the
     job is mid-way, whatever its pace), snapshots the store past the proxy (nothing commits while the endpoint
-    is away), and brings the endpoint back ``seconds`` later."""
+    is away), and brings the endpoint back ``seconds`` later. A job that ends without a commit record leaves no
+    cut armed on the shared proxy for the next test."""
 
     def __init__(self, spec: JobSpec, proxy: s3_server.EndpointProxy, seconds: float) -> None:
         super().__init__(daemon=True)
         self.spec, self.proxy, self.seconds = spec, proxy, seconds
         self.gone = proxy.cut_after(b"/commits/")
+        self.job_ended = threading.Event()
         self.before: dict[str, Any] = {}
         self.start()
 
     def run(self) -> None:
-        if not self.gone.wait(timeout=fault_harness.COMMIT_WAIT_S):
-            return
+        deadline = time.monotonic() + fault_harness.COMMIT_WAIT_S
+        while not self.gone.wait(timeout=0.1):
+            if self.job_ended.is_set() or time.monotonic() > deadline:
+                self.proxy.disarm()
+                return
         self.before = fault_harness.snapshot(open_store(self.spec.store), self.spec.epoch)
         time.sleep(self.seconds)
         self.proxy.start()
 
     def result(self) -> dict[str, Any]:
+        """Call once the job has ended: the store as it was while the endpoint was away."""
+        self.job_ended.set()
         self.join()
         assert self.before, "the endpoint never went away: the job wrote no commit record"
         return self.before
