@@ -13,7 +13,9 @@ import torch.nn.functional as F
 from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, average_rank_gt, dcrm, inlier_ratio
 from pipeline.labeler.inputs import PairInput
 from pipeline.labeler.satr import (
+    REFINE_CHUNK_ROWS,
     SatrConfig,
+    _refined_everywhere,
     build_module,
     num_parameters,
     reconstruction_loss,
@@ -342,3 +344,21 @@ def test_phi_g_on_some_rows_equals_phi_g_everywhere_on_those_rows(noisy_pair, tr
         for h in (restricted, module.residual(geo, sem, manager)[rows])
     ]
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-9)
+
+
+def test_the_e_step_refines_every_voxel_chunk_by_chunk_as_in_one_pass():
+    generator = torch.Generator().manual_seed(4)
+    module = build_module(32, 16, SatrConfig(), generator)
+    with torch.no_grad():  # a trained-looking refiner: alpha and f_omega's last layer away from their zero init
+        module.alpha.fill_(0.4)
+        module.omega_out.weight.normal_(0, 0.1, generator=generator)
+    rows = 2 * REFINE_CHUNK_ROWS + 37  # two full chunks and a short one
+    features_geo = F.normalize(torch.randn(rows, 32, generator=generator, dtype=torch.float64), dim=1)
+    h_g = torch.randn(rows, 32, generator=generator, dtype=torch.float64)
+    module = module.double()
+    with torch.no_grad():
+        for residual in (h_g, None):
+            one_pass = F.normalize(module.refine(features_geo, residual))
+            torch.testing.assert_close(
+                _refined_everywhere(module, features_geo, residual), one_pass, rtol=1e-12, atol=1e-12
+            )
