@@ -223,7 +223,7 @@ def main() -> None:
     parser.add_argument("--i-max", type=int, default=1, help="largest frame interval I; I ~ U{1..i_max} per pair")
     parser.add_argument("--layout", default="kitti", choices=("kitti", "nuscenes"), help="archive layout of --root")
     parser.add_argument("--root", default=None, help=f"archive root (default: {RUNS_ARCHIVE} or a generated one)")
-    parser.add_argument("--batch", type=int, default=4, help="pairs per labeler batch (a shard)")
+    parser.add_argument("--batch", type=int, default=4, help="pairs per labeler batch (a job's shard: 8 by default)")
     parser.add_argument("--teacher", default=None, help="FCGF checkpoint (default: small random init)")
     parser.add_argument("--segmenter-checkpoint", default=None, help="built-in UNet checkpoint (default: oracle)")
     parser.add_argument("--threads", type=int, default=2)

@@ -38,7 +38,9 @@ def train(
         Path | None, typer.Option(help="scan cache of F_sem and saliency, shared by labeling and SPD (OUT/cache)")
     ] = None,
     small: Annotated[bool, typer.Option(help="the narrow FCGF (16/32/64/96) for CPU runs")] = True,
-    shard_size: Annotated[int, typer.Option(min=1, help="pairs per labeling shard")] = 4,
+    shard_size: Annotated[
+        int, typer.Option(min=1, help="pairs per labeling shard, one SATR batch (a job's default; see README)")
+    ] = 8,
     workers: Annotated[int | None, typer.Option(min=1, help="labeler actors (default: one per CPU)")] = None,
     max_pairs_per_epoch: Annotated[int | None, typer.Option(min=1, help="cap the labeled pairs of an epoch")] = None,
     ray_address: Annotated[str, typer.Option(help="'local' (a private Ray) or a cluster address")] = "local",
