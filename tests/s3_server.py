@@ -129,7 +129,7 @@ class EndpointProxy:
         return self._gone
 
     def disarm(self) -> None:
-        """Forget an armed cut that has not happened (its job wrote no marked request)."""
+        """Forget an armed cut (one that happened, or whose job wrote no marked request)."""
         self._cut_marker = self._cut_upstream = None
 
     def _serve(self) -> None:
@@ -176,7 +176,7 @@ class EndpointProxy:
         if self._cut_marker is None:
             return False
         if sender is self._cut_upstream and not data.startswith(b"HTTP/1.1 100"):  # not an interim "Continue"
-            self._cut_marker = self._cut_upstream = None
+            self.disarm()  # the cut happens now, once
             return True
         if data.startswith(b"PUT ") and self._cut_marker in data.split(b"\r\n", 1)[0]:
             self._cut_upstream = receiver
