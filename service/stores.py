@@ -42,13 +42,13 @@ def resolve_under(roots: Sequence[Path], value: str, *, must_exist: bool, what: 
         raise PathNotAllowed(f"{what} contains a NUL byte")
     if "://" in value:
         raise PathNotAllowed(f"{what} {value!r}: only local paths under the configured roots are served")
-    given = Path(value).expanduser()
-    candidates = [given] if given.is_absolute() else [root / given for root in roots]
     try:
+        given = Path(value).expanduser()
+        candidates = [given] if given.is_absolute() else [root / given for root in roots]
         chosen = next((c for c in candidates if c.exists()), candidates[0])
         resolved = chosen.resolve(strict=False)
         exists = resolved.exists()
-    except (OSError, RuntimeError) as error:  # symlink loops, names too long
+    except (OSError, RuntimeError) as error:  # ~user of no such user, symlink loops, names too long
         raise PathNotAllowed(f"{what} {value!r} cannot be resolved: {error}") from None
     if not any(resolved == root or resolved.is_relative_to(root) for root in roots):
         listed = ", ".join(str(r) for r in roots)

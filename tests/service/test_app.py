@@ -255,6 +255,7 @@ BAD_SPECS: list[tuple[str, dict[str, Any], str]] = [
     ("store absolute outside", {"store": "/tmp/caesar-elsewhere"}, "store"),
     ("store symlink escape", {"store": "escape/s"}, "store"),
     ("store root itself", {"store": "."}, "store"),
+    ("store in no such user's home", {"store": "~no-such-user-caesar/s"}, "store"),
     ("store URI", {"store": "s3://bucket/labels"}, "store"),
     ("cache outside", {"cache": "../elsewhere"}, "cache"),
     ("cache root itself", {"cache": "."}, "cache"),
@@ -487,6 +488,7 @@ def test_runs_list_the_training_folders_with_their_epochs_and_plots(client: Test
     assert client.get("/runs/runs/demo/plots/passwd").status_code == 422
     assert client.get("/runs/half/epochs").status_code == 404
     assert client.get("/runs/escape/elsewhere/epochs").status_code == 404
+    assert client.get("/runs/~no-such-user-caesar/plots/average_rank.png").status_code == 404
     assert TestClient(client.app).get("/runs").status_code == 401
 
 
