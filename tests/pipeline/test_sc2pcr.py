@@ -292,7 +292,11 @@ def test_inlier_counts_match_the_consensus_masks():
 
 
 def test_hypotheses_and_poses_are_todays(today, koide):
-    """Against the implementation before the rewrite: the same seeds and winner, poses equal to 1e-8."""
+    """Against the implementation before the rewrite: the same seeds and winner, poses equal to 1e-8.
+
+    The seeds are compared as a set, each with its hypothesis: the two compute SC with different float32
+    roundings, so two seeds whose confidences tie to a few ulp may come in either order (seen on an AVX2 CPU).
+    """
     source, _, _ = koide
     voxels = source[voxel_downsample_indices(source, 0.3)]
     rng = np.random.default_rng(11)
@@ -301,11 +305,16 @@ def test_hypotheses_and_poses_are_todays(today, koide):
         p, q = _as_torch(src.astype(np.float32), tgt.astype(np.float32))
         weights = torch.from_numpy(rng.random(n))
         ours, theirs = sc2pcr(p, q, config, weights), today.reference_sc2pcr(p, q, config, weights)
-        np.testing.assert_array_equal(ours.hypotheses.seed_rows.numpy(), theirs.hypotheses.seed_rows.numpy())
+        seeds_ours, seeds_theirs = ours.hypotheses.seed_rows.numpy(), theirs.hypotheses.seed_rows.numpy()
+        by_seed_ours, by_seed_theirs = np.argsort(seeds_ours), np.argsort(seeds_theirs)
+        np.testing.assert_array_equal(seeds_ours[by_seed_ours], seeds_theirs[by_seed_theirs])
         np.testing.assert_allclose(
-            ours.hypotheses.T_target_source.numpy(), theirs.hypotheses.T_target_source.numpy(), atol=1e-3
+            ours.hypotheses.T_target_source.numpy()[by_seed_ours],
+            theirs.hypotheses.T_target_source.numpy()[by_seed_theirs],
+            atol=1e-3,
         )
-        assert ours.best_hypothesis == theirs.best_hypothesis and ours.n_inliers == theirs.n_inliers
+        assert seeds_ours[ours.best_hypothesis] == seeds_theirs[theirs.best_hypothesis]
+        assert ours.n_inliers == theirs.n_inliers
         np.testing.assert_allclose(ours.T_target_source.numpy(), theirs.T_target_source.numpy(), atol=1e-8)
         hyps = generate_hypotheses(p, q, config, weights)
         np.testing.assert_array_equal(hyps.used_rows.numpy(), theirs.hypotheses.used_rows.numpy())
