@@ -8,7 +8,8 @@ The stages, each a function of tensors on any device (the device of the inputs):
 2. ``pick_seeds``: the leading eigenvector of SC by power iteration, then non-maximum suppression among
    those source pairs; the ``seed_ratio * N`` best are seeds.
 3. ``second_order_compatibility``: SC2 = (hard_tight[seeds] @ hard_tight) * hard[seeds], the seeds' rows only,
-   as an exact int8 product with int32 counts (``common_neighbours``).
+   exact: popcounts of bit-packed rows on the CPU (an int8 product with int32 counts, ``common_neighbours``,
+   where hard is dense and the CPU has int8 dot-product instructions), a float32 product elsewhere.
 4. ``generate_hypotheses``: every seed grows to its k1 most SC2-compatible correspondences, re-ranked to k2 by
    the local SC2 inside that set; a weighted SVD (weights: leading eigenvector of the local SC) per seed. The
    sets' local hard / SC are read from the global matrices.
@@ -23,6 +24,7 @@ labeler turns it into a failed row. Numerics: compatibilities in float32 on cent
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -41,7 +43,7 @@ from pipeline.registration import Features, RansacConfig, RegistrationResult
 
 _BLOCK_ELEMENTS = 1 << 21  # float32 entries per block of the N x N first-order work (8 MB)
 _MATCH_CHUNK = 1024  # query rows per float64 similarity block: 1024 x 8000 is 66 MB
-_SPARSE_BELOW = 0.25  # share of hard entries below which bit-packed SC2 beats the int8 product (measured, 1 thread)
+_SPARSE_BELOW = 0.25  # hard entries share below which bit-packed SC2 beats the VNNI int8 product (1 thread)
 _DENSITY_SAMPLE_ROWS = 128  # seed rows that estimate that share
 
 
@@ -217,6 +219,16 @@ def pick_seeds(scores: torch.Tensor, source_near: torch.Tensor, max_seeds: int) 
     return ranked[:max_seeds]
 
 
+@functools.cache
+def fast_int8_products() -> bool:
+    """Whether this CPU has the int8 dot-product instructions (AVX-512 VNNI, AMX) torch's int8 product runs on.
+
+    Without them ``torch._int_mm`` falls back to a scalar loop: on an AVX2-only AMD EPYC, 85 s for 800 seed rows
+    x 8000 x 8000, where the bit-packed counts take 0.10-0.15 s at any density (2 threads).
+    """
+    return any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_vnni_supported", "_is_amx_tile_supported"))
+
+
 def common_neighbours(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(R, N) int32 a @ b of boolean a (R, K) and b (K, N): exact counts, as an int8 product on the CPU.
 
@@ -232,13 +244,16 @@ def second_order_compatibility(
 ) -> torch.Tensor:
     """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows]: (S, N) float32 common tight neighbours.
 
-    hard, hard_tight (N, N) bool; only the S requested rows are computed. ``sparse`` (default: on the CPU when
-    under a quarter of hard[rows] is set, as with mostly-outlier correspondences) counts bit-packed rows only
-    where hard is set; otherwise the dense exact product, ``chunk`` rows at a time. Both give the same counts.
+    hard, hard_tight (N, N) bool; only the S requested rows are computed. ``sparse`` (default: on the CPU, unless
+    it has fast int8 products and at least a quarter of hard[rows] is set, as with mostly-inlier correspondences)
+    counts bit-packed rows only where hard is set; otherwise the dense exact product, ``chunk`` rows at a time.
+    Both give the same counts.
     """
     if sparse is None:
-        sample = hard[rows[:_DENSITY_SAMPLE_ROWS]]
-        sparse = hard.device.type == "cpu" and int(torch.count_nonzero(sample)) < _SPARSE_BELOW * sample.numel()
+        sparse = hard.device.type == "cpu"
+        if sparse and fast_int8_products():
+            sample = hard[rows[:_DENSITY_SAMPLE_ROWS]]
+            sparse = int(torch.count_nonzero(sample)) < _SPARSE_BELOW * sample.numel()
     if sparse:
         return second_order_sparse_cpu(hard, hard_tight, rows)
     out = torch.empty((len(rows), hard.shape[1]), dtype=torch.float32, device=hard.device)

@@ -6,7 +6,8 @@
   vectorises), with the same float32 arithmetic (no fused multiply-add, no fast math). Both paths agree to float32
   rounding of the distances (a few ulp; an entry within that of a threshold may fall on the other side).
 - ``second_order_sparse_cpu``: SC2 = popcount(tight_r AND tight_j) on bit-packed rows, only where hard[r, j];
-  exact integer counts like the dense int8 product, and cheaper below about a quarter of hard entries.
+  exact integer counts like the dense int8 product; cheaper than that below about a quarter of hard entries where
+  the CPU has VNNI, and at any density where it has not (``sc2pcr.fast_int8_products``).
 - ``consensus_counts_cpu``: inliers per hypothesis from the residuals themselves (float64), one pass.
 
 Threads: torch's; one thread runs the loops' serial builds (``pipeline.labeler.kernels``).
