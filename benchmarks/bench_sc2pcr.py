@@ -19,7 +19,11 @@ Every (estimator, N) runs in a fresh process with ``--threads`` torch and OpenMP
 (``resource.getrusage(...).ru_maxrss``) over the cold run, i.e. what the call needed above what was already
 resident (features, imports).
 
+``--inliers S`` makes a random share S of the core's correspondences true matches (the target under the true pose,
+2 cm noise), as a trained teacher's proposals are: then most of hard is set and SC2 takes its dense path.
+
     .venv/bin/python benchmarks/bench_sc2pcr.py [--threads 2] [--repeats 3] [--sizes 1000 4000 8000] [--no-ransac]
+        [--inliers 0.5]
 """
 
 from __future__ import annotations
@@ -173,6 +177,7 @@ def make_pair(folder: Path, seed: int) -> None:
 
 def child(args: argparse.Namespace) -> None:
     """One (estimator, N) measurement; prints one JSON line."""
+    from pipeline.geometry import transform_points
     from pipeline.metrics import pose_errors
     from pipeline.registration import Features, Ransac, RansacConfig
 
@@ -187,6 +192,10 @@ def child(args: argparse.Namespace) -> None:
         )
         p = torch.from_numpy(source.points[keep_a][rows_a.numpy()])
         q = torch.from_numpy(target.points[keep_b][rows_b.numpy()])
+        if args.inliers > 0:  # a trained matcher's share of true matches: their targets under the true pose
+            true = rng.random(len(p)) < args.inliers
+            moved = transform_points(data["T"], p.numpy()[true]) + rng.normal(scale=0.02, size=(int(true.sum()), 3))
+            q[torch.from_numpy(true)] = torch.from_numpy(moved).to(q.dtype)
         print(json.dumps(_core(p, q, args.repeats)))
         return
     estimator: Sc2PcrEstimator | Ransac = (
@@ -228,7 +237,7 @@ def measure(kind: str, n: int, folder: Path, args: argparse.Namespace) -> dict[s
     env = os.environ | {"OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
     cmd = [sys.executable, __file__, "--child", kind, "--n", str(n), "--folder", str(folder)]
     cmd += ["--threads", str(args.threads), "--repeats", str(args.repeats)]
-    cmd += ["--ransac-iterations", str(args.ransac_iterations)]
+    cmd += ["--ransac-iterations", str(args.ransac_iterations), "--inliers", str(args.inliers)]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -241,6 +250,9 @@ def main() -> None:
     parser.add_argument("--ransac-iterations", type=int, default=4_000_000)
     parser.add_argument("--no-ransac", action="store_true", help="skip the RANSAC column")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--inliers", type=float, default=0.0, help="share of the core's correspondences made true matches (dense SC2)"
+    )
     parser.add_argument("--child", choices=["sc2", "core", "ransac"], help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--folder", help=argparse.SUPPRESS)
@@ -254,7 +266,8 @@ def main() -> None:
         with np.load(folder / "pair.npz") as data:
             sizes = (len(data["pa"]), len(data["pb"]))
         print(f"pair: {SCAN.name} and its moved copy, {sizes[0]} / {sizes[1]} FPFH keypoints; {args.threads} threads")
-        print(f"RANSAC: protocol settings, at most {args.ransac_iterations:,} iterations\n")
+        print(f"RANSAC: protocol settings, at most {args.ransac_iterations:,} iterations")
+        print(f"core / today: a random {100 * args.inliers:.0f} % of the FPFH matches replaced by true ones\n")
         head = f"{'N':>6} | {'sc2 s':>7} {'cold':>6} {'peak MB':>8} {'RRE/RTE':>12} | {'core s':>7} {'today s':>7}"
         head += (
             f" {'today/core':>10} {'max |dT|':>9} {'peak MB':>8} | {'ransac s':>8} {'RRE/RTE':>12} | {'ransac/sc2':>10}"
