@@ -26,7 +26,7 @@ from pipeline.segmentation.base import Segmenter, make_segmenter
 from schemas.jobs import JobSpec
 from schemas.label_store import GT_INLIER_THRESHOLD_M, CommitRecord, rows_to_table
 from schemas.scan import Scan, ScanPair, SequenceIndex
-from workers.store import open_store
+from workers.store import LabelStore, open_store
 
 
 @dataclass(frozen=True)
@@ -73,8 +73,16 @@ class ShardLabeler:
         self.cache = job_cache(spec, segmenter, teacher.config.voxel_size) if labeler.needs_semantics else None
         self.runner = PairLabelingRunner(teacher, labeler, segmenter, self.device, cache=self.cache)
         self.archive = archive if archive is not None else open_archive(spec.dataset, spec.archive_root)
-        self.store = open_store(spec.store, create=True)
+        self._store: LabelStore | None = None
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
+
+    @property
+    def store(self) -> LabelStore:
+        """The job's store, opened on the first shard: an object store that is away then fails that shard, which
+        the driver retries with backoff, instead of the actor's start, which would fail the job."""
+        if self._store is None:
+            self._store = open_store(self.spec.store, create=True)
+        return self._store
 
     def ready(self) -> str:
         """Returns once the models are loaded (the driver waits on it before sending work)."""

@@ -1,8 +1,10 @@
-"""The driver's publish step through an object-store outage: retried like a shard, or the job fails naming the store.
+"""The driver's publish step and a labeler's start through an object-store outage: the publish step is retried
+like a shard, or the job fails naming the store; a labeler starts without its store, so the outage fails a shard
+(which the driver retries), never the job.
 
-The store is a bucket on the test S3 server, reached through an ``EndpointProxy`` that is down when publishing
-starts and comes back 1.5 s later; each request is tried once (``CAESAR_OBJECT_IO_ATTEMPTS=1``), so only the
-driver's own retries can carry the step over the outage.
+The store is a bucket on the test S3 server, reached through an ``EndpointProxy`` that is down when the step
+starts (and, for publishing, comes back 1.5 s later); each request is tried once (``CAESAR_OBJECT_IO_ATTEMPTS=1``),
+so only the driver's own retries can carry the step over the outage.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pipeline import objstore
 from pipeline.objstore import ObjectStoreUnavailableError
 from tests import s3_server
 from tests.workers.conftest import make_spec
+from workers.actors import ShardLabeler, ShardTask
 from workers.driver import _JobRun
 from workers.shards import plan_job
 from workers.store import open_store
@@ -63,3 +66,24 @@ def test_an_outage_longer_than_the_retries_fails_the_step(
 ) -> None:
     with pytest.raises(ObjectStoreUnavailableError, match=f"s3://{s3_bucket}/store"):
         publish_during_outage(small_kitti, s3_bucket, 0, monkeypatch)  # no retry: the outage outlasts one try
+
+
+def test_a_labeler_starts_while_the_store_is_away_and_labels_once_it_is_back(
+    small_kitti: Path, s3_bucket: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spec = make_spec(small_kitti, f"s3://{s3_bucket}/store-away")
+    plan = plan_job(spec)
+    open_store(spec.store, create=True).claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, "job-away")
+    proxy = s3_server.EndpointProxy(s3_server.free_port(), int(os.environ[s3_server.PORT_ENV]))
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{proxy.port}")  # the proxy, not yet listening
+    monkeypatch.setenv(objstore.ATTEMPTS_ENV, "1")
+    labeler = ShardLabeler(spec)  # an actor's start: the models load, the store is not read
+    task = ShardTask("job-away", 0, 0, plan.shard(0).pairs)
+    with pytest.raises(ObjectStoreUnavailableError, match=f"s3://{s3_bucket}/store-away"):
+        labeler.label_shard(task)  # a failed shard, which the driver retries with backoff
+    proxy.start()
+    try:
+        result = labeler.label_shard(ShardTask("job-away", 0, 1, plan.shard(0).pairs))
+    finally:
+        proxy.stop()
+    assert result.labeled and result.won and result.record.attempt == 1
