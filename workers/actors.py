@@ -9,6 +9,7 @@ returned as it is, without labeling: retries and duplicate deliveries are no-ops
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
 import time
@@ -73,16 +74,14 @@ class ShardLabeler:
         self.cache = job_cache(spec, segmenter, teacher.config.voxel_size) if labeler.needs_semantics else None
         self.runner = PairLabelingRunner(teacher, labeler, segmenter, self.device, cache=self.cache)
         self.archive = archive if archive is not None else open_archive(spec.dataset, spec.archive_root)
-        self._store: LabelStore | None = None
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
 
-    @property
+    @functools.cached_property
     def store(self) -> LabelStore:
-        """The job's store, opened on the first shard: an object store that is away then fails that shard, which
-        the driver retries with backoff, instead of the actor's start, which would fail the job."""
-        if self._store is None:
-            self._store = open_store(self.spec.store, create=True)
-        return self._store
+        """The job's store, opened on the first shard (and again on the next while opening fails): an object store
+        that is away then fails that shard, which the driver retries with backoff, instead of the actor's start,
+        which would fail the job."""
+        return open_store(self.spec.store, create=True)
 
     def ready(self) -> str:
         """Returns once the models are loaded (the driver waits on it before sending work)."""
