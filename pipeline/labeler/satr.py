@@ -25,12 +25,13 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from pipeline.fcgf import BasicBlockBN, HardestContrastiveConfig
 from pipeline.labeler.dcrm import (
@@ -193,12 +194,77 @@ class SatrModule(nn.Module):
 
     def refine(self, features_geo: torch.Tensor, h_g: torch.Tensor | None) -> torch.Tensor:
         """F_refined = h_r + f_omega(h_r), h_r = F_geo + tanh(alpha) sg(h_g) (eq. low), row by row (R, d_geo)."""
-        refined_input = features_geo if h_g is None else features_geo + torch.tanh(self.alpha) * h_g.detach()
+        refined_input = self.refiner_input(features_geo, h_g)
         return refined_input + self.omega_out(torch.relu(self.omega_hidden(refined_input)))
+
+    def refine_unit(self, features_geo: torch.Tensor, h_g: torch.Tensor | None) -> torch.Tensor:
+        """F_refined L2-normalised, (R, d_geo): what DCRM and the losses read. The values and gradients of
+        ``F.normalize(self.refine(...))``, computed REFINE_CHUNK_ROWS rows at a time (``_UnitRefine``)."""
+        hidden, out = self.omega_hidden, self.omega_out
+        return _UnitRefine.apply(
+            self.refiner_input(features_geo, h_g), hidden.weight, hidden.bias, out.weight, out.bias
+        )
+
+    def refiner_input(self, features_geo: torch.Tensor, h_g: torch.Tensor | None) -> torch.Tensor:
+        """h_r = F_geo + tanh(alpha) sg(h_g), F_geo itself without the residual extractor: (R, d_geo)."""
+        return features_geo if h_g is None else features_geo + torch.tanh(self.alpha) * h_g.detach()
 
     def reconstruct(self, features_geo: torch.Tensor, h_g: torch.Tensor) -> torch.Tensor:
         """f_phi(F_geo + sg(tanh(alpha)) h_g) (eq. recon_loss), row by row: (R, d_sem)."""
         return self.f_phi(features_geo + torch.tanh(self.alpha).detach() * h_g)
+
+
+REFINE_CHUNK_ROWS = 8192  # the refiner's (rows, refiner_hidden) activations stay in cache: 2.4x faster at 108k rows
+NORM_EPS = 1e-12  # F.normalize's
+
+
+class _UnitRefine(torch.autograd.Function):
+    """normalize(h_r + W_2 relu(W_1 h_r + b_1) + b_2) of rows h_r (R, d), REFINE_CHUNK_ROWS rows at a time.
+
+    The backward recomputes each chunk's hidden activations instead of keeping all of them, so that a chunk's
+    (rows, hidden) block is still in cache when it is used: forward and backward together take 55 ms against
+    120 ms of autograd through ``SatrModule.refine`` and F.normalize at 75k rows (an M-step's; 2 threads), with
+    the same values.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any, rows: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor
+    ) -> torch.Tensor:
+        unit, norms = torch.empty_like(rows), rows.new_empty(len(rows))
+        for chunk in _chunks(len(rows)):
+            hidden = torch.addmm(b1, rows[chunk], w1.T).clamp_min_(0)
+            refined = torch.addmm(b2, hidden, w2.T).add_(rows[chunk])
+            norms[chunk] = torch.linalg.vector_norm(refined, dim=1)
+            torch.div(refined, norms[chunk].clamp_min(NORM_EPS)[:, None], out=unit[chunk])
+        ctx.save_for_backward(rows, w1, b1, w2, unit, norms)
+        return unit
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad_unit: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        rows, w1, b1, w2, unit, norms = ctx.saved_tensors
+        grad_unit = grad_unit.contiguous()
+        grad_rows = torch.empty_like(rows)
+        grad_w1, grad_b1, grad_w2 = torch.zeros_like(w1), torch.zeros_like(b1), torch.zeros_like(w2)
+        grad_b2 = rows.new_zeros(w2.shape[0])
+        for chunk in _chunks(len(rows)):
+            x, g, y, norm = rows[chunk], grad_unit[chunk], unit[chunk], norms[chunk]
+            before_relu = torch.addmm(b1, x, w1.T)
+            # through the normalisation: (g - y <y, g>) / |z|; where |z| was clamped to eps, g / eps
+            radial = (y * g).sum(dim=1, keepdim=True) * (norm > NORM_EPS)[:, None]
+            grad_refined = (g - y * radial) / norm.clamp_min(NORM_EPS)[:, None]
+            grad_w2.addmm_(grad_refined.T, before_relu.clamp_min(0))
+            grad_b2 += grad_refined.sum(dim=0)
+            grad_hidden = torch.ops.aten.threshold_backward(grad_refined @ w2, before_relu, 0)  # relu's
+            grad_w1.addmm_(grad_hidden.T, x)
+            grad_b1 += grad_hidden.sum(dim=0)
+            torch.addmm(grad_refined, grad_hidden, w1, out=grad_rows[chunk])  # the identity path plus f_omega's
+        return grad_rows, grad_w1, grad_b1, grad_w2, grad_b2
+
+
+def _chunks(num_rows: int) -> list[slice]:
+    return [slice(first, first + REFINE_CHUNK_ROWS) for first in range(0, num_rows, REFINE_CHUNK_ROWS)]
 
 
 def num_parameters(module: nn.Module) -> int:
@@ -218,18 +284,16 @@ def build_module(d_geo: int, d_sem: int | None, config: SatrConfig, generator: t
 # losses (all on unit refined features: s is the cosine, as the paper says)
 
 
-def rerank_loss(refined_src: torch.Tensor, refined_tgt: torch.Tensor, matches: DcrmMatches, tau: float) -> torch.Tensor:
-    """L_rerank of one direction (eq. rerank): mean over C_hat of log(1 + sum_{k != j} exp((s_k - s_j) / tau)).
+def rerank_terms(anchors: torch.Tensor, candidates: torch.Tensor, selected: torch.Tensor, tau: float) -> torch.Tensor:
+    """The terms of L_rerank (eq. rerank), whose mean over C_hat is one direction's loss: log(1 + sum_{k != j}
+    exp((s_k - s_j) / tau)) for each query of C_hat.
 
-    refined_src (M, d), refined_tgt (N, d) unit features; ``matches`` fixes each query's candidates and its
-    selected candidate j. The sum includes k = j as exp(0) = 1, so the term is logsumexp_k(s_k/tau) - s_j/tau.
+    anchors (S, d) the queries' unit features, candidates (S, K, d) those of their candidate sets, selected (S,)
+    int64 the place j of each query's match in its list -> (S,). The sum includes k = j as exp(0) = 1, so a term
+    is logsumexp_k(s_k / tau) - s_j / tau.
     """
-    if not matches.num_matches:
-        return refined_src.sum() * 0.0
-    anchors = take_rows(refined_src, matches.src_rows)  # (S, d)
-    similarity = torch.einsum("sd,skd->sk", anchors, take_rows(refined_tgt, matches.candidates)) / tau  # (S, K)
-    selected = similarity.gather(1, (matches.ranks - 1)[:, None])[:, 0]
-    return (torch.logsumexp(similarity, dim=1) - selected).mean()
+    similarity = torch.einsum("sd,skd->sk", anchors, candidates) / tau  # (S, K)
+    return torch.logsumexp(similarity, dim=1) - similarity.gather(1, selected[:, None])[:, 0]
 
 
 def volume_regulariser(refined: torch.Tensor, gamma: float, eps: float) -> torch.Tensor:
@@ -411,7 +475,7 @@ def refine_batch(
         start = time.perf_counter()
         with torch.no_grad():
             h_g = _residual_everywhere(module, stacked)
-            refined = _split(_refined_everywhere(module, stacked.features_geo, h_g), stacked)
+            refined = _split(module.refine_unit(stacked.features_geo, h_g), stacked)
         results = _dcrm_all(refined, pair_cue_list, dcrm_config, queries)
         timings.append(("satr_e_step", time.perf_counter() - start))
         history.append(_batch_rank(results))
@@ -486,19 +550,6 @@ def _residual_everywhere(module: SatrModule, stacked: _Stacked) -> torch.Tensor 
     if not module.has_residual:
         return None
     return module.residual(stacked.features_geo, stacked.features_sem, stacked.manager)
-
-
-REFINE_CHUNK_ROWS = 8192  # the refiner's (rows, refiner_hidden) activations stay in cache: 2.4x faster at 108k rows
-
-
-def _refined_everywhere(module: SatrModule, features_geo: torch.Tensor, h_g: torch.Tensor | None) -> torch.Tensor:
-    """The E-step's unit refined features (N, d_geo) at every voxel, without gradient, REFINE_CHUNK_ROWS rows at a
-    time (the refiner works row by row, so the rows are those of one pass over all of them)."""
-    refined = torch.empty_like(features_geo)
-    for first in range(0, len(features_geo), REFINE_CHUNK_ROWS):
-        rows = slice(first, first + REFINE_CHUNK_ROWS)
-        refined[rows] = F.normalize(module.refine(features_geo[rows], None if h_g is None else h_g[rows]))
-    return refined
 
 
 def _dcrm_all(
@@ -583,12 +634,23 @@ class _StepRows:
     results: Sequence[DcrmResult]  # the training subsets of C_hat, one per pair, in the rows of each cloud
     rows: torch.Tensor  # (R,) ascending stacked rows the refiner runs on
     refiner_inputs: tuple[torch.Tensor, torch.Tensor | None]  # F_geo (R, d_geo) and the E-step's h_g at ``rows``
-    matches: tuple[tuple[DcrmMatches, DcrmMatches], ...]  # ('rerank') per pair, both directions in rows of ``rows``
+    rerank: tuple[_RerankTerms, ...]  # ('rerank') every pair's and direction's terms, one entry per list length K
     cloud_rows: tuple[slice, ...]  # per cloud, its part of ``rows`` (ascending rows: a contiguous part)
     reconstruction_clouds: tuple[slice, ...]  # per cloud, its part of the L_rec rows
     # F_geo (S, d_geo) and F_sem (S, d_sem) at the L_rec rows; None without the residual extractor
     reconstruction_inputs: tuple[torch.Tensor, torch.Tensor] | None
     reconstruction_block: _BlockRows | None  # f_psi restricted to the L_rec rows; None: L_rec on every voxel
+
+
+@dataclass(frozen=True, eq=False)
+class _RerankTerms:
+    """The L_rerank terms of every pair and direction of an M-step whose candidate lists have one length K, in the
+    rows of the step's refiner rows, so that one gather serves the whole batch (and its backward is one scatter)."""
+
+    anchors: torch.Tensor  # (S,) int64 the queries of C_hat
+    candidates: torch.Tensor  # (S, K) int64 their candidate sets
+    selected: torch.Tensor  # (S,) int64 0..K-1, the place of each query's match in its list
+    weights: torch.Tensor  # (S,) 1 / |C_hat| of the term's direction: the weighted sum is the sum of directions' means
 
 
 @dataclass(frozen=True, eq=False)
@@ -614,15 +676,7 @@ def _step_rows(
     rows = _rows_read(stacked, results, config)
     lookup = torch.full((stacked.num_voxels,), -1, dtype=torch.int64, device=rows.device)
     lookup[rows] = torch.arange(len(rows), device=rows.device)
-    matches = []
-    if config.loss == "rerank":
-        for index, result in enumerate(results):
-            first_src, first_tgt = stacked.offsets[2 * index], stacked.offsets[2 * index + 1]
-            forward = replace(result.forward, src_rows=lookup[result.forward.src_rows + first_src],
-                              candidates=lookup[result.forward.candidates + first_tgt])  # fmt: skip
-            backward = replace(result.backward, src_rows=lookup[result.backward.src_rows + first_tgt],
-                               candidates=lookup[result.backward.candidates + first_src])  # fmt: skip
-            matches.append((forward, backward))
+    rerank = _rerank_terms(stacked, results, lookup) if config.loss == "rerank" else ()
     sampled = reconstruction_rows
     if sampled is None:
         sampled = torch.arange(stacked.num_voxels, device=rows.device)
@@ -635,9 +689,25 @@ def _step_rows(
                                stacked.features_geo[maps[0]])  # fmt: skip
     refiner_inputs = (stacked.features_geo[rows], None if h_g is None else h_g[rows])
     return _StepRows(
-        results, rows, refiner_inputs, tuple(matches), _cloud_slices(rows, stacked), _cloud_slices(sampled, stacked),
+        results, rows, refiner_inputs, rerank, _cloud_slices(rows, stacked), _cloud_slices(sampled, stacked),
         reconstruction_inputs, block,
     )  # fmt: skip
+
+
+def _rerank_terms(stacked: _Stacked, results: Sequence[DcrmResult], lookup: torch.Tensor) -> tuple[_RerankTerms, ...]:
+    """Both directions of C_hat of every pair as L_rerank terms; ``lookup`` (N,) maps stacked rows to the refiner's
+    rows. Grouped by candidate-list length K (one group unless a cloud has fewer than K voxels)."""
+    groups: dict[int, list[tuple[torch.Tensor, ...]]] = {}
+    for index, result in enumerate(results):
+        first_src, first_tgt = stacked.offsets[2 * index], stacked.offsets[2 * index + 1]
+        for matches, first_query, first_candidate in ((result.forward, first_src, first_tgt),
+                                                      (result.backward, first_tgt, first_src)):  # fmt: skip
+            if not matches.num_matches:
+                continue
+            weights = stacked.features_geo.new_full((matches.num_matches,), 1 / matches.num_matches)
+            rows = (lookup[matches.src_rows + first_query], lookup[matches.candidates + first_candidate])
+            groups.setdefault(matches.candidates.shape[1], []).append((*rows, matches.ranks - 1, weights))
+    return tuple(_RerankTerms(*(torch.cat(column) for column in zip(*group, strict=True))) for group in groups.values())
 
 
 def _cloud_slices(rows: torch.Tensor, stacked: _Stacked) -> tuple[slice, ...]:
@@ -660,14 +730,15 @@ def _satr_loss(
     cloud; L_rec on the rows of ``step.reconstruction_block`` (every voxel without one). The refiner reads the
     E-step's h_g.
     """
-    unit = F.normalize(module.refine(*step.refiner_inputs), dim=1)
+    unit = module.refine_unit(*step.refiner_inputs)
+    clouds = _parts(unit, step.cloud_rows)
     total = unit.new_zeros(())
+    for terms in step.rerank:  # L_rerank of every pair and direction
+        anchors, candidates = take_rows(unit, terms.anchors), take_rows(unit, terms.candidates)
+        total = total + (rerank_terms(anchors, candidates, terms.selected, config.tau) * terms.weights).sum()
     for index, result in enumerate(step.results):
-        if config.loss == "rerank":
-            forward, backward = step.matches[index]
-            total = total + rerank_loss(unit, unit, forward, config.tau) + rerank_loss(unit, unit, backward, config.tau)
-        else:
-            unit_src, unit_tgt = (unit[step.cloud_rows[2 * index + side]] for side in (0, 1))  # every voxel
+        if config.loss == "reg":
+            unit_src, unit_tgt = clouds[2 * index], clouds[2 * index + 1]  # every voxel
             pairs = torch.cat(
                 [
                     torch.stack([result.forward.src_rows, result.forward.tgt_rows], dim=1),
@@ -680,7 +751,7 @@ def _satr_loss(
             )
         if config.use_volume_regulariser:
             for cloud in (2 * index, 2 * index + 1):
-                total = total + volume_regulariser(unit[step.cloud_rows[cloud]], config.gamma, config.eps)
+                total = total + volume_regulariser(clouds[cloud], config.gamma, config.eps)
     if step.reconstruction_inputs is not None:
         # L_rec^P + L_rec^Q of every pair on the sampled rows; the division below makes it a mean over pairs
         sampled_geo, sampled_sem = step.reconstruction_inputs
@@ -691,9 +762,15 @@ def _satr_loss(
             h_sample = module.residual_rows(block.inputs_sem, block.inputs_geo, block.manager, block.rows, block.maps)
         reconstructed = module.reconstruct(sampled_geo, h_sample)
         parts = step.reconstruction_clouds
-        per_cloud = [reconstruction_loss(sampled_sem[part], reconstructed[part]) for part in parts]
-        total = total + torch.stack(per_cloud).sum()
+        per_cloud = zip(_parts(sampled_sem, parts), _parts(reconstructed, parts), strict=True)
+        total = total + torch.stack([reconstruction_loss(sem, rec) for sem, rec in per_cloud]).sum()
     return total / len(step.results)
+
+
+def _parts(rows: torch.Tensor, parts: Sequence[slice]) -> tuple[torch.Tensor, ...]:
+    """``rows`` cut into the contiguous ``parts`` that cover it, by ``split``: its backward is one concatenation,
+    where indexing each part would fill and add a gradient of every row once per part."""
+    return rows.split([part.stop - part.start for part in parts])
 
 
 def _rows_read(stacked: _Stacked, results: Sequence[DcrmResult], config: SatrConfig) -> torch.Tensor:

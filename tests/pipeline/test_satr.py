@@ -4,25 +4,30 @@ lowering AR on a noisy teacher and leaving a good one alone, determinism and the
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, average_rank_gt, dcrm, inlier_ratio
+from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, average_rank_gt, dcrm, inlier_ratio, pair_cues, run_dcrm
 from pipeline.labeler.inputs import PairInput
 from pipeline.labeler.satr import (
     REFINE_CHUNK_ROWS,
     SatrConfig,
-    _refined_everywhere,
+    _satr_loss,
+    _stack,
+    _step_rows,
+    _training_subset,
     build_module,
     num_parameters,
     reconstruction_loss,
     refine_batch,
-    rerank_loss,
+    rerank_terms,
     volume_regulariser,
 )
+from pipeline.rows import take_rows
 from pipeline.segmentation.oracle import OracleSegmenter
 from pipeline.sparse import CoordinateManager
 from tests.pipeline.test_dcrm import (
@@ -151,7 +156,61 @@ def test_rerank_loss_is_the_paper_formula():
         s = (src[i] @ tgt[candidates[i]].T).double().numpy()
         j = int(ranks[i]) - 1
         expected += math.log(1 + sum(math.exp((s[k] - s[j]) / tau) for k in range(4) if k != j)) / 6
-    assert float(rerank_loss(src, tgt, matches, tau)) == pytest.approx(expected, rel=1e-5)
+    assert float(rerank_direction(src, tgt, matches, tau)) == pytest.approx(expected, rel=1e-5)
+
+
+def rerank_direction(refined_src, refined_tgt, matches: DcrmMatches, tau: float) -> torch.Tensor:
+    """L_rerank of one direction: the mean of its terms."""
+    anchors, candidates = take_rows(refined_src, matches.src_rows), take_rows(refined_tgt, matches.candidates)
+    return rerank_terms(anchors, candidates, matches.ranks - 1, tau).mean()
+
+
+def test_the_batch_loss_is_every_pairs_losses_taken_one_by_one(noisy_pair, good_pair):
+    """The M-step gathers every pair's L_rerank terms at once; its loss and gradients are those of the paper's
+    sum, pair by pair and direction by direction, on the refined features of every voxel."""
+    config = SatrConfig(training_queries=0, reconstruction_sample=0)  # every pair of C_hat: sizes differ
+    batch = [noisy_pair, good_pair]
+    stacked = _stack(batch, needs_semantics=True)
+    stacked = replace(stacked, features_geo=stacked.features_geo.double(), features_sem=stacked.features_sem.double())
+    generator = torch.Generator().manual_seed(0)
+    module = build_module(32, stacked.d_sem, config, generator).double()
+    with torch.no_grad():  # an adapter some steps into training
+        module.alpha.fill_(0.3)
+        module.omega_out.weight.normal_(0, 0.1, generator=generator)
+    with torch.no_grad():
+        h_g = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager)
+    results = [
+        _training_subset(run_dcrm(p.source.features, p.target.features, pair_cues(p, SEMANTIC_DCRM), SEMANTIC_DCRM),
+                         config.training_queries, generator)
+        for p in batch
+    ]  # fmt: skip
+    step = _step_rows(module, stacked, results, h_g, None, config)
+
+    def gradients(loss: torch.Tensor) -> list[torch.Tensor]:
+        return list(torch.autograd.grad(loss, list(module.parameters()), allow_unused=True, materialize_grads=True))
+
+    batched = _satr_loss(module, stacked, step, config, generator)
+    unit = F.normalize(module.refine(stacked.features_geo, h_g), dim=1)  # every voxel, by autograd
+    h_now = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager)
+    reconstructed = module.reconstruct(stacked.features_geo, h_now)
+    reference = unit.new_zeros(())
+    for index, result in enumerate(results):
+        clouds = [slice(stacked.offsets[2 * index + side], stacked.offsets[2 * index + side + 1]) for side in (0, 1)]
+        unit_src, unit_tgt = unit[clouds[0]], unit[clouds[1]]
+        reference = reference + rerank_direction(unit_src, unit_tgt, result.forward, config.tau)
+        reference = reference + rerank_direction(unit_tgt, unit_src, result.backward, config.tau)
+        read = [  # the voxels of each cloud that the losses read: its queries and the other direction's candidates
+            torch.unique(torch.cat([queries.src_rows, other.candidates.flatten()]))
+            for queries, other in ((result.forward, result.backward), (result.backward, result.forward))
+        ]
+        for cloud_unit, rows in zip((unit_src, unit_tgt), read, strict=True):
+            reference = reference + volume_regulariser(cloud_unit[rows], config.gamma, config.eps)
+        for cloud in clouds:
+            reference = reference + reconstruction_loss(stacked.features_sem[cloud], reconstructed[cloud])
+    reference = reference / len(batch)
+    assert float(batched.detach()) == pytest.approx(float(reference.detach()), rel=1e-12)
+    for got, expected in zip(gradients(batched), gradients(reference), strict=True):
+        torch.testing.assert_close(got, expected, rtol=1e-9, atol=1e-12)
 
 
 def test_volume_regulariser_is_the_paper_formula():
@@ -346,7 +405,7 @@ def test_phi_g_on_some_rows_equals_phi_g_everywhere_on_those_rows(noisy_pair, tr
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-9)
 
 
-def test_the_e_step_refines_every_voxel_chunk_by_chunk_as_in_one_pass():
+def test_the_chunked_unit_refiner_gives_autograd_values_and_gradients_through_refine():
     generator = torch.Generator().manual_seed(4)
     module = build_module(32, 16, SatrConfig(), generator)
     with torch.no_grad():  # a trained-looking refiner: alpha and f_omega's last layer away from their zero init
@@ -355,10 +414,15 @@ def test_the_e_step_refines_every_voxel_chunk_by_chunk_as_in_one_pass():
     rows = 2 * REFINE_CHUNK_ROWS + 37  # two full chunks and a short one
     features_geo = F.normalize(torch.randn(rows, 32, generator=generator, dtype=torch.float64), dim=1)
     h_g = torch.randn(rows, 32, generator=generator, dtype=torch.float64)
+    weights = torch.randn(rows, 32, generator=generator, dtype=torch.float64)  # a loss that weighs every entry
     module = module.double()
-    with torch.no_grad():
-        for residual in (h_g, None):
-            one_pass = F.normalize(module.refine(features_geo, residual))
-            torch.testing.assert_close(
-                _refined_everywhere(module, features_geo, residual), one_pass, rtol=1e-12, atol=1e-12
-            )
+    for residual in (h_g, None):
+        inputs = features_geo.clone().requires_grad_()
+        results = []
+        for unit in (module.refine_unit(inputs, residual), F.normalize(module.refine(inputs, residual))):
+            loss = (unit * weights).sum() + unit[:, 0].square().sum()
+            grads = torch.autograd.grad(loss, [inputs, *module.parameters()], allow_unused=True, materialize_grads=True)
+            results.append((unit.detach(), *grads))
+        for got, expected in zip(*results, strict=True):
+            torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-12)
+    assert float(results[0][1].abs().sum()) > 0  # the refiner's rows get a gradient (alpha's path is h_g's)
