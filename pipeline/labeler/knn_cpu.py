@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from numba import prange
 
-from pipeline.labeler.kernels import Kernel
+from pipeline.kernels import Kernel
 
 GROUP = 16  # keys per group maximum: one AVX-512 register of float32
 # fast-math flags that let LLVM vectorise the maxima but keep infinities (the empty list's threshold)

@@ -10,7 +10,7 @@
   the CPU has VNNI, and at any density where it has not (``sc2pcr.fast_int8_products``).
 - ``consensus_counts_cpu``: inliers per hypothesis from the residuals themselves (float64), one pass.
 
-Threads: torch's; one thread runs the loops' serial builds (``pipeline.labeler.kernels``).
+Threads: torch's; one thread runs the loops' serial builds (``pipeline.kernels``).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from pipeline.labeler.kernels import Kernel
+from pipeline.kernels import Kernel
 
 
 @Kernel

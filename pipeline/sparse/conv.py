@@ -6,7 +6,10 @@ The pairs are processed in chunks of at most CHUNK_ELEMENTS gathered values, reu
 memory stays bounded and the gathered rows are still in cache for their GEMM and scatter.
 Inputs with few columns (C_in * K <= DENSE_GATHER_MAX_COLUMNS, e.g. FCGF's first layer, C_in = 1, K = 125) take a
 dense path instead: gather a (N_out, K * C_in) neighbour matrix, zeros where a neighbour is missing, and do one GEMM.
-index_add_ sums duplicate rows correctly on any number of CPU threads.
+The scatter adds a chunk's products into their rows offset by offset: within one offset every output row (and every
+input row) occurs at most once, so on the CPU a numba loop adds each offset's rows in parallel and the offsets one
+after another (``_add_rows``): each row sums its terms in the order index_add_ does, 5x faster than index_add_
+(43k x 24 values into 220k rows, 2 threads). Elsewhere index_add_ does it.
 """
 
 from __future__ import annotations
@@ -14,9 +17,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
+from numba import prange
 from torch.autograd.function import once_differentiable
 
+from pipeline.kernels import Kernel
 from pipeline.sparse.kernel_map import KernelMap
 
 DENSE_GATHER_MAX_COLUMNS = 256
@@ -106,7 +112,7 @@ def _convolve(features_in: torch.Tensor, weight: torch.Tensor, kernel_map: Kerne
         rows = torch.index_select(features_in, 0, kernel_map.in_index[start:stop], out=rows_buffer[: stop - start])
         products = products_buffer[: stop - start]  # (R, C_out)
         _multiply_pieces(rows, weights, pieces, products)
-        out.index_add_(0, kernel_map.out_index[start:stop], products)
+        _add_rows(out, kernel_map.out_index[start:stop], products, pieces)
     return out
 
 
@@ -150,9 +156,30 @@ def _backward(
         grad_rows = torch.index_select(grad_out, 0, kernel_map.out_index[start:stop], out=grad_rows_buffer[:length])
         if grad_in is not None:
             _multiply_pieces(grad_rows, weights_t, pieces, products_buffer[:length])
-            grad_in.index_add_(0, kernel_map.in_index[start:stop], products_buffer[:length])
+            _add_rows(grad_in, kernel_map.in_index[start:stop], products_buffer[:length], pieces)
         if grad_weights:
             rows = torch.index_select(features_in, 0, kernel_map.in_index[start:stop], out=rows_buffer[:length])
             for offset, piece_start, piece_stop in pieces:
                 grad_weights[offset].addmm_(rows[piece_start:piece_stop].t(), grad_rows[piece_start:piece_stop])
     return grad_in, grad_weight
+
+
+def _add_rows(out: torch.Tensor, index: torch.Tensor, rows: torch.Tensor, pieces: list[tuple[int, int, int]]) -> None:
+    """out[index[r]] += rows[r] for the rows (R, C) of one chunk, whose ``pieces`` (offset, start, stop) each hold
+    one offset's pairs: numba on the CPU, index_add_ elsewhere."""
+    if out.device.type != "cpu" or out.dtype != rows.dtype or not (out.is_contiguous() and rows.is_contiguous()):
+        out.index_add_(0, index, rows)
+        return
+    bounds = np.array([pieces[0][1], *(stop for _, _, stop in pieces)], dtype=np.int64)
+    _add_rows_by_piece(out.numpy(), index.contiguous().numpy(), rows.numpy(), bounds)
+
+
+@Kernel
+def _add_rows_by_piece(out, index, rows, bounds):
+    """out[index[r]] += rows[r] for r in bounds[0]..bounds[-1]: piece after piece (rows bounds[p]..bounds[p+1]-1),
+    the rows of a piece in parallel, since a piece's index holds no row twice."""
+    for piece in range(len(bounds) - 1):
+        for r in prange(bounds[piece], bounds[piece + 1]):
+            target, source = out[index[r]], rows[r]
+            for c in range(source.shape[0]):
+                target[c] += source[c]

@@ -19,6 +19,7 @@ from pipeline.sparse import (
     restrict_kernel_map,
     sparse_conv,
 )
+from pipeline.sparse.conv import _add_rows
 
 
 @pytest.fixture
@@ -258,3 +259,44 @@ def test_a_restricted_map_refuses_input_rows_that_miss_a_neighbour():
     out_rows = torch.arange(10)
     with pytest.raises(ValueError, match="every input neighbour"):
         restrict_kernel_map(full_map, out_rows, out_rows)
+
+
+def built_maps() -> dict[str, KernelMap]:
+    """One map of every kind the project builds, on a cloud large enough for several chunks at 24 channels."""
+    manager = CoordinateManager(random_coords(seed=13, extent=40, density=0.3))
+    full = manager.kernel_map(1, 1, 3)
+    out_rows = torch.arange(0, full.num_out, 3)
+    return {
+        "submanifold k3": full,
+        "strided k3": manager.kernel_map(1, 2, 3),
+        "strided k2": manager.kernel_map(1, 2, 2),
+        "transposed k3": manager.kernel_map(1, 2, 3).transposed,
+        "restricted k3": restrict_kernel_map(full, out_rows, neighbour_rows(full, out_rows)),
+    }
+
+
+@pytest.mark.parametrize("name", list(built_maps()))
+def test_no_row_occurs_twice_within_an_offset(name: str) -> None:
+    """What the CPU scatter relies on to add an offset's rows in parallel."""
+    kernel_map = built_maps()[name]
+    for _, start, stop in kernel_map.offset_slices():
+        for index in (kernel_map.in_index[start:stop], kernel_map.out_index[start:stop]):
+            assert len(torch.unique(index)) == stop - start
+
+
+@pytest.mark.parametrize("name", ["submanifold k3", "transposed k3"])
+def test_the_cpu_scatter_adds_exactly_what_index_add_adds(name: str, restore_threads: None) -> None:
+    kernel_map = built_maps()[name]
+    chunks = kernel_map.pair_chunks((1 << 20) // 24)
+    assert len(chunks) > 1  # chunks that cut an offset, and offsets that share a chunk
+    gen = torch.Generator().manual_seed(3)
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for index in (kernel_map.out_index, kernel_map.in_index):
+            start_values = torch.randn(int(index.max()) + 1, 24, generator=gen)
+            ours, reference = start_values.clone(), start_values.clone()
+            for start, stop, pieces in chunks:
+                rows = torch.randn(stop - start, 24, generator=gen)
+                _add_rows(ours, index[start:stop], rows, pieces)
+                reference.index_add_(0, index[start:stop], rows)
+            assert torch.equal(ours, reference)
