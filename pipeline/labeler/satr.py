@@ -292,7 +292,8 @@ def rerank_terms(anchors: torch.Tensor, candidates: torch.Tensor, selected: torc
     int64 the place j of each query's match in its list -> (S,). The sum includes k = j as exp(0) = 1, so a term
     is logsumexp_k(s_k / tau) - s_j / tau.
     """
-    similarity = torch.einsum("sd,skd->sk", anchors, candidates) / tau  # (S, K)
+    # a broadcast product, not einsum: einsum's backward is a bmm of (d, 1) x (1, K) blocks, 1.5x slower here
+    similarity = (candidates * anchors[:, None, :]).sum(dim=2) / tau  # (S, K)
     return torch.logsumexp(similarity, dim=1) - similarity.gather(1, selected[:, None])[:, 0]
 
 
