@@ -167,7 +167,8 @@ def _backward(
 def _add_rows(out: torch.Tensor, index: torch.Tensor, rows: torch.Tensor, pieces: list[tuple[int, int, int]]) -> None:
     """out[index[r]] += rows[r] for the rows (R, C) of one chunk, whose ``pieces`` (offset, start, stop) each hold
     one offset's pairs: numba on the CPU, index_add_ elsewhere."""
-    if out.device.type != "cpu" or out.dtype != rows.dtype or not (out.is_contiguous() and rows.is_contiguous()):
+    numba_types = out.dtype == rows.dtype and out.dtype in (torch.float32, torch.float64)  # numpy has no bfloat16
+    if out.device.type != "cpu" or not numba_types or not (out.is_contiguous() and rows.is_contiguous()):
         out.index_add_(0, index, rows)
         return
     bounds = np.array([pieces[0][1], *(stop for _, _, stop in pieces)], dtype=np.int64)
