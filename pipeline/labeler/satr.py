@@ -636,8 +636,10 @@ class _StepRows:
     rows: torch.Tensor  # (R,) ascending stacked rows the refiner runs on
     refiner_inputs: tuple[torch.Tensor, torch.Tensor | None]  # F_geo (R, d_geo) and the E-step's h_g at ``rows``
     rerank: tuple[_RerankTerms, ...]  # ('rerank') every pair's and direction's terms, one entry per list length K
-    cloud_rows: tuple[slice, ...]  # per cloud, its part of ``rows`` (ascending rows: a contiguous part)
-    reconstruction_clouds: tuple[slice, ...]  # per cloud, its part of the L_rec rows
+    # per cloud, how many of ``rows`` lie in it (ascending rows: contiguous parts, cut by ``split``, whose backward
+    # is one concatenation where indexing each part would fill and add a gradient of every row once per part)
+    cloud_sizes: tuple[int, ...]
+    reconstruction_sizes: tuple[int, ...]  # per cloud, how many of the L_rec rows lie in it
     # F_geo (S, d_geo) and F_sem (S, d_sem) at the L_rec rows; None without the residual extractor
     reconstruction_inputs: tuple[torch.Tensor, torch.Tensor] | None
     reconstruction_block: _BlockRows | None  # f_psi restricted to the L_rec rows; None: L_rec on every voxel
@@ -690,7 +692,7 @@ def _step_rows(
                                stacked.features_geo[maps[0]])  # fmt: skip
     refiner_inputs = (stacked.features_geo[rows], None if h_g is None else h_g[rows])
     return _StepRows(
-        results, rows, refiner_inputs, rerank, _cloud_slices(rows, stacked), _cloud_slices(sampled, stacked),
+        results, rows, refiner_inputs, rerank, _cloud_sizes(rows, stacked), _cloud_sizes(sampled, stacked),
         reconstruction_inputs, block,
     )  # fmt: skip
 
@@ -711,10 +713,10 @@ def _rerank_terms(stacked: _Stacked, results: Sequence[DcrmResult], lookup: torc
     return tuple(_RerankTerms(*(torch.cat(column) for column in zip(*group, strict=True))) for group in groups.values())
 
 
-def _cloud_slices(rows: torch.Tensor, stacked: _Stacked) -> tuple[slice, ...]:
-    """Per cloud, the part of ascending stacked ``rows`` that lies in it."""
+def _cloud_sizes(rows: torch.Tensor, stacked: _Stacked) -> tuple[int, ...]:
+    """Per cloud, how many of ascending stacked ``rows`` lie in it."""
     bounds = torch.searchsorted(rows, torch.tensor(stacked.offsets, device=rows.device)).tolist()
-    return tuple(slice(a, b) for a, b in itertools.pairwise(bounds))
+    return tuple(b - a for a, b in itertools.pairwise(bounds))
 
 
 def _satr_loss(
@@ -732,7 +734,7 @@ def _satr_loss(
     E-step's h_g.
     """
     unit = module.refine_unit(*step.refiner_inputs)
-    clouds = _parts(unit, step.cloud_rows)
+    clouds = unit.split(step.cloud_sizes)
     total = unit.new_zeros(())
     for terms in step.rerank:  # L_rerank of every pair and direction
         anchors, candidates = take_rows(unit, terms.anchors), take_rows(unit, terms.candidates)
@@ -762,16 +764,10 @@ def _satr_loss(
         else:
             h_sample = module.residual_rows(block.inputs_sem, block.inputs_geo, block.manager, block.rows, block.maps)
         reconstructed = module.reconstruct(sampled_geo, h_sample)
-        parts = step.reconstruction_clouds
-        per_cloud = zip(_parts(sampled_sem, parts), _parts(reconstructed, parts), strict=True)
+        sizes = step.reconstruction_sizes
+        per_cloud = zip(sampled_sem.split(sizes), reconstructed.split(sizes), strict=True)
         total = total + torch.stack([reconstruction_loss(sem, rec) for sem, rec in per_cloud]).sum()
     return total / len(step.results)
-
-
-def _parts(rows: torch.Tensor, parts: Sequence[slice]) -> tuple[torch.Tensor, ...]:
-    """``rows`` cut into the contiguous ``parts`` that cover it, by ``split``: its backward is one concatenation,
-    where indexing each part would fill and add a gradient of every row once per part."""
-    return rows.split([part.stop - part.start for part in parts])
 
 
 def _rows_read(stacked: _Stacked, results: Sequence[DcrmResult], config: SatrConfig) -> torch.Tensor:
