@@ -1,10 +1,10 @@
 """numba loops that run on torch's threads: each compiled twice, threaded (its prange) and serial.
 
-The CPU kernels of the labelers (``labeler.sc2pcr_cpu``, ``labeler.knn_cpu``) and the sparse convolution's scatter
-(``sparse.conv``) are ``Kernel``s. A process pinned to one thread (a
-Ray actor, a ``--threads 1`` benchmark) calls the serial build and starts no OpenMP team: numba's OpenMP pool
-binds torch's libgomp (one soname) and, at launch, sets torch's thread count to numba's, which is restored after
-every threaded call.
+The CPU kernels of the labelers (``labeler.sc2pcr_cpu``, ``labeler.knn_cpu``), the sparse convolution's scatter
+(``sparse.conv``) and its kernel maps' search (``sparse.kernel_map_cpu``) are ``Kernel``s. A process pinned to one
+thread (a Ray actor, a ``--threads 1`` benchmark) calls the serial build and starts no OpenMP team: numba's OpenMP
+pool binds torch's libgomp (one soname) and, at launch, sets torch's thread count to numba's, which is restored
+after every threaded call.
 """
 
 from __future__ import annotations

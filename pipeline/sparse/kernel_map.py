@@ -15,6 +15,7 @@ from functools import cached_property
 
 import torch
 
+from pipeline.sparse.kernel_map_cpu import kernel_map_pairs
 from pipeline.sparse.keys import KEY_MARGIN, offset_keys
 
 
@@ -107,23 +108,47 @@ def build_kernel_map(
     base_keys_out: torch.Tensor,
     kernel_size: int,
     skip_identity: bool,
+    order_out: torch.Tensor | None = None,
 ) -> KernelMap:
-    """Kernel map of a k^3 kernel by sort + searchsorted.
+    """Kernel map of a k^3 kernel by sort + search.
 
     sorted_keys_in (N_in,): ascending keys of the input voxels in input-stride grid units; order_in (N_in,): their
-    input rows. base_keys_out (N_out,): keys of the output voxels in the same units. skip_identity: the zero offset
-    pairs every row with itself (a submanifold conv), so it is implied rather than searched.
-    Keys along z are consecutive integers, so for each (dx, dy) column of the kernel one binary search finds the
-    first input at or after (dx, dy, lo), and the inputs at dz = lo..lo+k-1 can only be the next k sorted keys.
+    input rows. base_keys_out (N_out,): keys of the output voxels in the same units; order_out (N_out,): the
+    output rows by ascending key, where the caller has them (the CPU search is faster in that order; the map is the
+    same). skip_identity: the zero offset pairs every row with itself (a submanifold conv), so it is implied
+    rather than searched. Keys along z are consecutive integers, so for each (dx, dy) column of the kernel one
+    search finds the first input at or after (dx, dy, lo), and the inputs at dz = lo..lo+k-1 can only be the next
+    k sorted keys. On the CPU a numba loop does the search (``kernel_map_cpu``), elsewhere torch.
     """
     device = base_keys_out.device
     offsets = kernel_offsets(kernel_size, device)  # (K, 3), z fastest
     num_in, num_out = len(sorted_keys_in), len(base_keys_out)
     low = -((kernel_size - 1) // 2)
     identity_offset = -low * (kernel_size**2 + kernel_size + 1) if skip_identity else None
+    column_keys = offset_keys(offsets[::kernel_size])  # (k^2,) keys of (dx, dy, lo)
+    if device.type != "cpu":
+        return _build_by_columns(sorted_keys_in, order_in, base_keys_out, kernel_size, column_keys, identity_offset)
+    rows_out = order_out if order_out is not None else torch.arange(num_out)
+    pairs = kernel_map_pairs(
+        sorted_keys_in, order_in, base_keys_out, rows_out, column_keys, kernel_size, identity_offset
+    )
+    return KernelMap(*pairs, identity_offset, num_in, num_out)
+
+
+def _build_by_columns(
+    sorted_keys_in: torch.Tensor,
+    order_in: torch.Tensor,
+    base_keys_out: torch.Tensor,
+    kernel_size: int,
+    column_keys: torch.Tensor,
+    identity_offset: int | None,
+) -> KernelMap:
+    """``build_kernel_map`` in torch: one searchsorted of every output per (dx, dy) column."""
+    device = base_keys_out.device
+    num_in, num_out = len(sorted_keys_in), len(base_keys_out)
     in_parts, out_parts, counts = [], [], []
     window = torch.arange(kernel_size, device=device)
-    for column, column_key in enumerate(offset_keys(offsets[::kernel_size]).tolist()):
+    for column, column_key in enumerate(column_keys.tolist()):
         # column_table[dz * N_out + o]: input row at (dx, dy, lo + dz) of output o, num_in where there is none
         column_table = torch.full((kernel_size * num_out,), num_in, dtype=torch.int64, device=device)
         if num_in > 0:

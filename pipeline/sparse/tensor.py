@@ -72,7 +72,10 @@ class CoordinateManager:
         coords_out = self.coords(stride_out)
         # output voxels expressed in input-stride grid units (exact: stride_in divides them)
         base_keys_out = pack_keys(coords_out[:, 0], torch.div(coords_out[:, 1:], stride_in, rounding_mode="floor"))
-        return build_kernel_map(sorted_keys_in, order_in, base_keys_out, kernel_size, stride_in == stride_out)
+        _, order_out = self.sorted_keys(stride_out)  # ascending keys at stride_out ascend at stride_in too
+        return build_kernel_map(
+            sorted_keys_in, order_in, base_keys_out, kernel_size, stride_in == stride_out, order_out
+        )
 
 
 def _check_stride(stride: int) -> None:

@@ -20,6 +20,8 @@ from pipeline.sparse import (
     sparse_conv,
 )
 from pipeline.sparse.conv import _add_rows
+from pipeline.sparse.kernel_map import _build_by_columns, build_kernel_map
+from pipeline.sparse.keys import offset_keys, pack_keys
 
 
 @pytest.fixture
@@ -300,3 +302,50 @@ def test_the_cpu_scatter_adds_exactly_what_index_add_adds(name: str, restore_thr
                 _add_rows(ours, index[start:stop], rows, pieces)
                 reference.index_add_(0, index[start:stop], rows)
             assert torch.equal(ours, reference)
+
+
+def map_inputs(manager: CoordinateManager, stride_in: int, stride_out: int) -> tuple[torch.Tensor, ...]:
+    """build_kernel_map's key inputs as the manager makes them: (sorted input keys, their rows, output keys, the
+    output rows by ascending key)."""
+    sorted_keys_in, order_in = manager.sorted_keys(stride_in)
+    coords_out = manager.coords(stride_out)
+    base_keys_out = pack_keys(coords_out[:, 0], torch.div(coords_out[:, 1:], stride_in, rounding_mode="floor"))
+    return sorted_keys_in, order_in, base_keys_out, manager.sorted_keys(stride_out)[1]
+
+
+@pytest.mark.parametrize(
+    ("stride_in", "stride_out", "kernel_size"),
+    [(1, 2, 1), (1, 1, 3), (1, 1, 5), (2, 2, 3), (1, 2, 2), (1, 2, 3), (2, 4, 3)],
+)
+def test_the_cpu_kernel_map_is_the_torch_one(
+    stride_in: int, stride_out: int, kernel_size: int, restore_threads: None
+) -> None:
+    """The numba walk against torch's per-column search, pair for pair, in voxels stored in a shuffled order, with
+    the outputs walked by ascending key, in row order and backwards (a binary search wherever the walk would move
+    back), at one and two threads."""
+    coords = random_coords(seed=17, extent=30, density=0.3)
+    coords = coords[torch.randperm(len(coords), generator=torch.Generator().manual_seed(0))]
+    sorted_keys_in, order_in, base_keys_out, by_key = map_inputs(CoordinateManager(coords), stride_in, stride_out)
+    low = -((kernel_size - 1) // 2)
+    identity = -low * (kernel_size**2 + kernel_size + 1) if stride_in == stride_out else None
+    column_keys = offset_keys(kernel_offsets(kernel_size)[::kernel_size])
+    reference = _build_by_columns(sorted_keys_in, order_in, base_keys_out, kernel_size, column_keys, identity)
+    assert len(reference.in_index) > 0  # a map with neighbours to find
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for order_out in (by_key, None, by_key.flip(0)):
+            ours = build_kernel_map(
+                sorted_keys_in, order_in, base_keys_out, kernel_size, stride_in == stride_out, order_out
+            )
+            assert torch.equal(ours.in_index, reference.in_index)
+            assert torch.equal(ours.out_index, reference.out_index)
+            assert ours.offset_counts == reference.offset_counts and ours.identity_offset == reference.identity_offset
+
+
+def test_a_cpu_kernel_map_without_inputs_or_outputs_is_empty() -> None:
+    keys = torch.tensor([3, 7, 8], dtype=torch.int64)
+    empty = torch.zeros(0, dtype=torch.int64)
+    no_inputs = build_kernel_map(empty, empty, keys, 3, False, torch.arange(3))
+    no_outputs = build_kernel_map(keys, torch.arange(3), empty, 3, False, empty)
+    for kernel_map in (no_inputs, no_outputs):
+        assert len(kernel_map.in_index) == len(kernel_map.out_index) == 0 and kernel_map.offset_counts == (0,) * 27
