@@ -16,9 +16,12 @@ within 0.6 m of its true position, both on the teacher's features (before SATR),
 whether reselection helps. F_sem and the saliency come from a scan cache filled before the rows (steady
 state), except in the row "CAESAR (cold cache)" (an empty cache: the first epoch's cost). Rows beyond the paper
 (``BEYOND_PAPER``): DCRM's reselection also weighing feature similarity (``DcrmConfig.feature_weight``).
+``--repeats R`` runs all rows R times, round after round, so that a drift in the machine's speed meets every row:
+the table's times are the medians over the rounds, and CAESAR / EYOC-style is given per round and as the median.
 
     .venv/bin/python benchmarks/bench_labeler.py [--pairs 8] [--i-max 5] [--teacher CKPT]
         [--segmenter-checkpoint CKPT] [--layout nuscenes --root runs/synth/nuscenes] [--only "CAESAR,..."]
+        [--repeats 5]
 """
 
 from __future__ import annotations
@@ -229,7 +232,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--only", default=None, help="comma-separated row names, run in this order")
     parser.add_argument("--cache", default=None, help="scan cache folder kept across runs (default: a temporary one)")
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="rounds of all rows (times: medians over the rounds; ratios per round)"
+    )
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
     from pipeline.labeler.base import labeler_config
     from pipeline.labeler.caesar import CaesarConfig, CaesarLabeler
 
@@ -260,22 +268,42 @@ def main() -> None:
         title = (f"{num_pairs} pairs of {root} ({args.layout}), I <= {args.i_max}, teacher: {teacher}, "
                  f"F_sem: {semantics}, {args.threads} threads")  # fmt: skip
         print(f"\n{title}\n{HEADER}", flush=True)
-        results, lines = {}, []
-        for name, (labeler, options) in table.items():
-            cache = str(Path(tmp) / f"cold-cache-{len(results)}") if "cold cache" in name else warm_cache
-            task = common | {"batch": args.batch, "labeler": labeler, "options": options, "cache": cache}
-            results[name] = in_fresh_process(label_row, task)
-            pick = (shares[dcrm_of[name]], shares["feature NN"]) if name in dcrm_of else None
-            lines.append(row_line(name, results[name], pick))
-            print(lines[-1], flush=True)
-    print(f"\n{title}\n{HEADER}\n" + "\n".join(lines))
+        picks = {name: (shares[dcrm_of[name]], shares["feature NN"]) for name in dcrm_of}
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in table}
+        for round_ in range(args.repeats):  # rounds of every row: a drift in the machine's speed hits all rows
+            for name, (labeler, options) in table.items():
+                cache = str(Path(tmp) / f"cold-cache-{round_}") if "cold cache" in name else warm_cache
+                task = common | {"batch": args.batch, "labeler": labeler, "options": options, "cache": cache}
+                runs[name].append(in_fresh_process(label_row, task))
+                print(row_line(name, runs[name][-1], picks.get(name)), flush=True)
+        lines = [row_line(name, median_row(runs[name]), picks.get(name)) for name in table]
+    rounds = f", medians of {args.repeats} rounds" if args.repeats > 1 else ""
+    print(f"\n{title}{rounds}\n{HEADER}\n" + "\n".join(lines))
     print("F_sem and the saliency come from a warm scan cache except in the cold-cache row; RRE / RTE: medians;")
     print(f"pick % / NN %: source voxels whose DCRM pick / feature NN on the teacher's features is within "
           f"{PICK_RADIUS_M} m of the truth")  # fmt: skip
     for row in ("CAESAR", "CAESAR (cold cache)", "CAESAR (full-batch SATR)"):
-        if row in results and "EYOC-style" in results:
-            ratio = results[row]["seconds_per_pair"] / results["EYOC-style"]["seconds_per_pair"]
-            print(f"{row} / EYOC-style time per pair: {ratio:.2f}x")
+        if row in runs and "EYOC-style" in runs:
+            ratios = [
+                ours["seconds_per_pair"] / eyoc["seconds_per_pair"]
+                for ours, eyoc in zip(runs[row], runs["EYOC-style"], strict=True)
+            ]
+            each = f" (rounds: {', '.join(f'{r:.2f}' for r in ratios)})" if len(ratios) > 1 else ""
+            print(f"{row} / EYOC-style time per pair: {np.median(ratios):.2f}x{each}")
+
+
+def median_row(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """A row over its rounds: the labels of the first, the median seconds per pair and per stage, the largest peak
+    RSS. Every round labels the same pairs with the same seeds; a round whose labels differ is reported."""
+    for run in runs[1:]:
+        if (run["tir"], run["labels_per_pair"]) != (runs[0]["tir"], runs[0]["labels_per_pair"]):
+            print(f"note: a round's labels differ from the first's (tIR {run['tir']:.4f} vs {runs[0]['tir']:.4f})")
+    stages = {stage for run in runs for stage in run["stages"]}
+    return runs[0] | {
+        "seconds_per_pair": float(np.median([run["seconds_per_pair"] for run in runs])),
+        "stages": {stage: float(np.median([run["stages"].get(stage, 0.0) for run in runs])) for stage in stages},
+        "peak_rss_mb": max(run["peak_rss_mb"] for run in runs),
+    }
 
 
 if __name__ == "__main__":
