@@ -58,7 +58,8 @@ class ShardLabeler:
     def __init__(
         self, spec: JobSpec, device: str | None = None, torch_threads: int | None = 1, archive: Archive | None = None
     ) -> None:
-        """``archive``: the driver's, with the sequence indices it built while planning (none are rebuilt here)."""
+        """``archive``: the driver's, with the sequence indices it built while planning (none are rebuilt here);
+        without one, the spec's archive is opened on the first shard (see ``store``)."""
         import torch
 
         if torch_threads is not None:
@@ -73,8 +74,15 @@ class ShardLabeler:
         labeler = make_labeler(spec.labeler, spec.labeler_options)
         self.cache = job_cache(spec, segmenter, teacher.config.voxel_size) if labeler.needs_semantics else None
         self.runner = PairLabelingRunner(teacher, labeler, segmenter, self.device, cache=self.cache)
-        self.archive = archive if archive is not None else open_archive(spec.dataset, spec.archive_root)
+        if archive is not None:
+            self.archive = archive  # fills the cached property below
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
+
+    @functools.cached_property
+    def archive(self) -> Archive:
+        """The spec's archive, opened on the first shard when the driver passed none: a bucket that is away then
+        fails that shard, which the driver retries, instead of the actor's start."""
+        return open_archive(self.spec.dataset, self.spec.archive_root)
 
     @functools.cached_property
     def store(self) -> LabelStore:

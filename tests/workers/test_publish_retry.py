@@ -1,6 +1,6 @@
 """The driver's publish step and a labeler's start through an object-store outage: the publish step is retried
-like a shard, or the job fails naming the store; a labeler starts without its store, so the outage fails a shard
-(which the driver retries), never the job.
+like a shard, or the job fails naming the store; a labeler starts without its store or its archive, so the outage
+fails a shard (which the driver retries), never the job.
 
 The store is a bucket on the test S3 server, reached through an ``EndpointProxy`` that is down when the step
 starts (and, for publishing, comes back 1.5 s later); each request is tried once (``CAESAR_OBJECT_IO_ATTEMPTS=1``),
@@ -81,6 +81,27 @@ def test_a_labeler_starts_while_the_store_is_away_and_labels_once_it_is_back(
     task = ShardTask("job-away", 0, 0, plan.shard(0).pairs)
     with pytest.raises(ObjectStoreUnavailableError, match=f"s3://{s3_bucket}/store-away"):
         labeler.label_shard(task)  # a failed shard, which the driver retries with backoff
+    proxy.start()
+    try:
+        result = labeler.label_shard(ShardTask("job-away", 0, 1, plan.shard(0).pairs))
+    finally:
+        proxy.stop()
+    assert result.labeled and result.won and result.record.attempt == 1
+
+
+def test_a_labeler_starts_while_its_bucket_archive_is_away_and_labels_once_it_is_back(
+    small_kitti: Path, s3_bucket: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    archive_uri = s3_server.upload_tree(small_kitti, s3_bucket, "archive-away/kitti")
+    spec = make_spec(archive_uri, tmp_path / "store")  # type: ignore[arg-type]
+    plan = plan_job(spec)
+    proxy = s3_server.EndpointProxy(s3_server.free_port(), int(os.environ[s3_server.PORT_ENV]))
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{proxy.port}")  # the proxy, not yet listening
+    monkeypatch.setenv(objstore.ATTEMPTS_ENV, "1")
+    labeler = ShardLabeler(spec)  # no archive from a driver: the models load, the bucket is not read
+    open_store(spec.store, create=True).claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, "job-away")
+    with pytest.raises(ObjectStoreUnavailableError, match=archive_uri):
+        labeler.label_shard(ShardTask("job-away", 0, 0, plan.shard(0).pairs))  # a failed shard
     proxy.start()
     try:
         result = labeler.label_shard(ShardTask("job-away", 0, 1, plan.shard(0).pairs))
