@@ -68,40 +68,21 @@ def test_an_outage_longer_than_the_retries_fails_the_step(
         publish_during_outage(small_kitti, s3_bucket, 0, monkeypatch)  # no retry: the outage outlasts one try
 
 
-def test_a_labeler_starts_while_the_store_is_away_and_labels_once_it_is_back(
-    small_kitti: Path, s3_bucket: str, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize("away", ["store", "archive"])
+def test_a_labeler_starts_while_its_bucket_is_away_and_labels_once_it_is_back(
+    away: str, small_kitti: Path, s3_bucket: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    spec = make_spec(small_kitti, f"s3://{s3_bucket}/store-away")
+    archive = s3_server.upload_tree(small_kitti, s3_bucket, "archive-away/kitti") if away == "archive" else small_kitti
+    store = f"s3://{s3_bucket}/store-away" if away == "store" else tmp_path / "store"
+    spec = make_spec(archive, store)  # type: ignore[arg-type]
     plan = plan_job(spec)
     open_store(spec.store, create=True).claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, "job-away")
     proxy = s3_server.EndpointProxy(s3_server.free_port(), int(os.environ[s3_server.PORT_ENV]))
     monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{proxy.port}")  # the proxy, not yet listening
     monkeypatch.setenv(objstore.ATTEMPTS_ENV, "1")
-    labeler = ShardLabeler(spec)  # an actor's start: the models load, the store is not read
-    task = ShardTask("job-away", 0, 0, plan.shard(0).pairs)
-    with pytest.raises(ObjectStoreUnavailableError, match=f"s3://{s3_bucket}/store-away"):
-        labeler.label_shard(task)  # a failed shard, which the driver retries with backoff
-    proxy.start()
-    try:
-        result = labeler.label_shard(ShardTask("job-away", 0, 1, plan.shard(0).pairs))
-    finally:
-        proxy.stop()
-    assert result.labeled and result.won and result.record.attempt == 1
-
-
-def test_a_labeler_starts_while_its_bucket_archive_is_away_and_labels_once_it_is_back(
-    small_kitti: Path, s3_bucket: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    archive_uri = s3_server.upload_tree(small_kitti, s3_bucket, "archive-away/kitti")
-    spec = make_spec(archive_uri, tmp_path / "store")  # type: ignore[arg-type]
-    plan = plan_job(spec)
-    proxy = s3_server.EndpointProxy(s3_server.free_port(), int(os.environ[s3_server.PORT_ENV]))
-    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{proxy.port}")  # the proxy, not yet listening
-    monkeypatch.setenv(objstore.ATTEMPTS_ENV, "1")
-    labeler = ShardLabeler(spec)  # no archive from a driver: the models load, the bucket is not read
-    open_store(spec.store, create=True).claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, "job-away")
-    with pytest.raises(ObjectStoreUnavailableError, match=archive_uri):
-        labeler.label_shard(ShardTask("job-away", 0, 0, plan.shard(0).pairs))  # a failed shard
+    labeler = ShardLabeler(spec)  # an actor's start, no archive from a driver: the models load, no bucket is read
+    with pytest.raises(ObjectStoreUnavailableError, match=spec.store if away == "store" else spec.archive_root):
+        labeler.label_shard(ShardTask("job-away", 0, 0, plan.shard(0).pairs))  # a failed shard: the driver retries it
     proxy.start()
     try:
         result = labeler.label_shard(ShardTask("job-away", 0, 1, plan.shard(0).pairs))
