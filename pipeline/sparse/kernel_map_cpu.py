@@ -58,7 +58,7 @@ def _walk_columns(sorted_keys, order_in, base_keys, order_out, column_keys, k, i
             for c in range(num_columns):
                 start = base_keys[o] + column_keys[c]  # the key at (dx, dy, lo)
                 p = pointers[c]
-                if q == first or (p > 0 and sorted_keys[p - 1] >= start):  # first of the run, or behind: search
+                if q == first or (p > 0 and sorted_keys[p - 1] >= start):  # a run's first, or past the start
                     low, high = 0, num_in
                     while low < high:
                         middle = (low + high) >> 1
