@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from pipeline.labeler.inputs import CloudInput, PairInput
-from pipeline.labeler.knn import DEFAULT_CHUNK, feature_topk
+from pipeline.labeler.knn import DEFAULT_CHUNK, feature_topk, feature_topk_both
 
 LOG_EPS = 1e-12  # floor inside logarithms of probabilities
 
@@ -318,13 +318,26 @@ def reselect(
     c keep the candidate most similar in feature space, so with both cues off this is the feature nearest neighbour.
     """
     k = min(config.k_candidates, len(features_tgt))
-    if query_rows is None:
-        query_rows = torch.arange(len(features_src), device=features_src.device)
-        queries, query_cues = features_src, cues.source
-    else:
-        queries, query_cues = features_src[query_rows], cues.source.rows(query_rows)
+    queries = features_src if query_rows is None else features_src[query_rows]
     similarities, candidates = feature_topk(queries, features_tgt, k, chunk=config.chunk)  # (Q, K)
-    num_queries = len(queries)
+    return _choose(similarities, candidates, cues, config, query_rows)
+
+
+def _choose(
+    similarities: torch.Tensor,
+    candidates: torch.Tensor,
+    cues: PairCues,
+    config: DcrmConfig,
+    query_rows: torch.Tensor | None,
+) -> DcrmMatches:
+    """``reselect`` given the top-K search: similarities, candidates (Q, K) of the queries ``query_rows`` (Q,)
+    (None: every source row)."""
+    num_queries = len(candidates)
+    if query_rows is None:
+        query_rows = torch.arange(num_queries, device=candidates.device)
+        query_cues = cues.source
+    else:
+        query_cues = cues.source.rows(query_rows)
     scores = candidate_scores(query_cues, cues.target, candidates)  # c of all Q x K pairs
     criterion = scores
     if config.feature_weight > 0:  # log(c exp(lambda s)); c = 0 gives -inf, kept only when all of a row are 0
@@ -354,11 +367,21 @@ def run_dcrm(
     """DCRM in both directions on the given features (teacher or refined, L2-normalised), cues precomputed.
 
     ``query_rows`` (source rows, target rows) limits the queries of the two directions (SATR's sampled E-steps).
+    The two directions' top-K searches are one ``feature_topk_both``: one pass over the similarities when the
+    queries cover most of both clouds (the final pass over every voxel).
     """
     rows_src, rows_tgt = query_rows if query_rows is not None else (None, None)
+    k = config.k_candidates
     with torch.no_grad():
-        forward = reselect(features_src, features_tgt, cues, config, rows_src)
-        backward = reselect(features_tgt, features_src, cues.reversed(), config, rows_tgt)
+        if k > min(len(features_src), len(features_tgt)):  # a cloud of fewer than K voxels: K differs by direction
+            forward = reselect(features_src, features_tgt, cues, config, rows_src)
+            backward = reselect(features_tgt, features_src, cues.reversed(), config, rows_tgt)
+        else:
+            (sim_f, cand_f), (sim_b, cand_b) = feature_topk_both(
+                features_src, features_tgt, k, rows_src, rows_tgt, config.chunk
+            )
+            forward = _choose(sim_f, cand_f, cues, config, rows_src)
+            backward = _choose(sim_b, cand_b, cues.reversed(), config, rows_tgt)
     return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
 
 

@@ -1,14 +1,17 @@
 """Feature-space nearest neighbours by chunked matmul + top-k (faster than tree search at d = 32 on the CPU).
 
 On the CPU the top k of each float32 similarity block is selected by ``knn_cpu``'s kernels (one read of the
-block, not ``torch.topk``'s several passes); elsewhere, and for other dtypes, by torch.
+block, not ``torch.topk``'s several passes); elsewhere, and for other dtypes, by torch. ``feature_topk_both``
+searches both directions between two clouds; on the CPU, when its queries cover most of both clouds, from one
+matmul whose blocks are merged by row for one direction and by column for the other.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from pipeline.labeler.knn_cpu import RunningTop
+from pipeline.labeler.knn_cpu import RunningTop, RunningTopColumns
 
 # query rows per matmul: 256 x 20k float32 similarities (20 MB) stay in cache for topk; 4096-row blocks (320 MB)
 # made matmul + top-5 about 1.7x slower on this project's CPU machine (one thread, 20k x 20k, d = 32)
@@ -40,6 +43,51 @@ def feature_topk(
         sims.append(values)
         idx.append(indices)
     return torch.cat(sims), torch.cat(idx)
+
+
+def feature_topk_both(
+    features_a: torch.Tensor,
+    features_b: torch.Tensor,
+    k: int,
+    rows_a: torch.Tensor | None = None,
+    rows_b: torch.Tensor | None = None,
+    chunk: int = DEFAULT_CHUNK,
+) -> tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    """``feature_topk(features_a[rows_a], features_b, k)`` and ``feature_topk(features_b[rows_b], features_a, k)``,
+    rows (R,) int64 (default every row): the same values and indices.
+
+    On the CPU, when the two directions' queries would cost more than one pass over features_a @ features_b.T
+    (len(rows_a) len(b) + len(rows_b) len(a) >= len(a) len(b)), that one pass gives both: each of its blocks is
+    merged by row for the queries of a and by column for those of b. Its similarities are the separate searches'
+    where the matmul's dot products are symmetric (MKL's are here; a test checks). Otherwise, and for features that
+    are not all finite, the two searches run one after the other.
+    """
+    m, n = len(features_a), len(features_b)
+    queries_a = torch.arange(m, device=features_a.device) if rows_a is None else rows_a
+    queries_b = torch.arange(n, device=features_b.device) if rows_b is None else rows_b
+    on_cpu = features_a.device.type == "cpu" and features_a.dtype == features_b.dtype == torch.float32
+    shared = on_cpu and k <= min(m, n) and len(queries_a) * n + len(queries_b) * m >= m * n
+    if not shared or not (bool(torch.isfinite(features_a).all()) and bool(torch.isfinite(features_b).all())):
+        a_to_b = feature_topk(features_a if rows_a is None else features_a[rows_a], features_b, k, chunk)
+        return a_to_b, feature_topk(features_b if rows_b is None else features_b[rows_b], features_a, k, chunk)
+    active_a = np.zeros(m, dtype=np.bool_)
+    active_a[queries_a.numpy()] = True
+    b_to_a = RunningTopColumns(n, k, queries_b.numpy())
+    width = min(KEY_BLOCK, n)
+    buffer = features_a.new_empty(min(chunk, m) * width)
+    sims, idx = [], []
+    for first in range(0, m, chunk):
+        rows = features_a[first : first + chunk]
+        top = RunningTop(len(rows), k, width)
+        for first_key in range(0, n, width):
+            part = features_b[first_key : first_key + width]
+            block = torch.mm(rows, part.T, out=buffer[: len(rows) * len(part)].view(len(rows), len(part)))
+            top.merge(block, first_key, active=active_a[first : first + chunk])
+            b_to_a.merge(block, first, first_key)
+        values, indices = top.result()
+        sims.append(values)
+        idx.append(indices)
+    return (torch.cat(sims)[queries_a], torch.cat(idx)[queries_a]), b_to_a.result()
 
 
 def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int, buffer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -37,6 +37,7 @@ from schemas.scan import Scan
 VOXEL_M = 0.5  # coarse voxels keep the test clouds at about 2-3k voxels
 CROP_M = 18.0  # and so does a crop around the sensor
 GROUP = 5  # target voxels per feature-space cluster: the true match is somewhere in a top-5 list
+MATCH_FIELDS = ("src_rows", "tgt_rows", "ranks", "scores", "similarities", "candidates", "candidate_scores")
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -398,6 +399,15 @@ def test_both_directions_cues_reuse_and_proposals(small_archive):
     # the backward direction is the forward one on the swapped pair
     swapped = dcrm(PairInput(pair.target, pair.source), config)
     assert torch.equal(swapped.forward.tgt_rows, result.backward.tgt_rows)
+    # both directions come from one pass over the similarities: the matches of two separate searches
+    separate = (
+        reselect(pair.source.features, pair.target.features, cues, config),
+        reselect(pair.target.features, pair.source.features, cues.reversed(), config),
+    )
+    for got, expected in zip((result.forward, result.backward), separate, strict=True):
+        assert got.num_queries == expected.num_queries
+        for name in MATCH_FIELDS:
+            assert torch.equal(getattr(got, name), getattr(expected, name)), name
     # pair_score reproduces the candidate scores, and AR pools both directions
     rows = result.forward.src_rows.repeat_interleave(5)
     np.testing.assert_allclose(
@@ -435,7 +445,7 @@ def test_completing_a_sampled_pass_equals_the_pass_over_every_voxel(small_archiv
         completed = complete_dcrm(*features, cues, config, sampled, rows)
         for got, expected in ((completed.forward, full.forward), (completed.backward, full.backward)):
             assert got.num_queries == expected.num_queries
-            for name in ("src_rows", "tgt_rows", "ranks", "scores", "similarities", "candidates", "candidate_scores"):
+            for name in MATCH_FIELDS:
                 assert torch.equal(getattr(got, name), getattr(expected, name)), name
         assert completed.average_rank == full.average_rank
         if config.similarity_threshold > 0:  # the threshold dropped query rows on both sides of the split
