@@ -86,14 +86,33 @@ scores' (not a row of the paper): uniform c, which separates DCRM's scoring from
 
 
 def _mutual_rows(
-    features_src: torch.Tensor, features_tgt: torch.Tensor, src_rows: torch.Tensor, tgt_rows: torch.Tensor
+    features_src: torch.Tensor,
+    features_tgt: torch.Tensor,
+    src_rows: torch.Tensor,
+    tgt_rows: torch.Tensor,
+    nearest_src: torch.Tensor | None = None,
+    nearest_tgt: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """(L,) bool: label (src_rows[i], tgt_rows[i]) is a mutual nearest neighbour in the given feature space."""
-    if len(src_rows) == 0:
-        return torch.zeros(0, dtype=torch.bool, device=src_rows.device)
-    _, forward = feature_topk(features_src[src_rows], features_tgt, 1)
-    _, backward = feature_topk(features_tgt[tgt_rows], features_src, 1)
-    return (forward[:, 0] == tgt_rows) & (backward[:, 0] == src_rows)
+    """(L,) bool: label (src_rows[i], tgt_rows[i]) is a mutual nearest neighbour in the given feature space.
+
+    nearest_src (M,), nearest_tgt (N,) int64: each voxel's feature nearest neighbour in the other cloud where a
+    search on these features already found it, -1 where not; only the labels' voxels without one are searched.
+    """
+    forward = _nearest(features_src, features_tgt, src_rows, nearest_src)
+    backward = _nearest(features_tgt, features_src, tgt_rows, nearest_tgt)
+    return (forward == tgt_rows) & (backward == src_rows)
+
+
+def _nearest(
+    features: torch.Tensor, others: torch.Tensor, rows: torch.Tensor, known: torch.Tensor | None
+) -> torch.Tensor:
+    """(L,) int64: the feature nearest neighbour among ``others`` of each voxel ``rows``, from ``known`` (-1: not
+    known) or searched."""
+    found = torch.full_like(rows, -1) if known is None else known[rows]
+    missing = torch.nonzero(found < 0).flatten()
+    if len(missing):
+        found[missing] = feature_topk(features[rows[missing]], others, 1)[1][:, 0]
+    return found
 
 
 def _labels(
@@ -186,7 +205,10 @@ class CaesarLabeler:
                 T, pose_score = fit.T_target_source.cpu().numpy(), float(fit.n_inliers)
         except DegenerateCorrespondences as error:
             return PairLabels.failed(f"degenerate geometry: {error}", timings)
-        spd = _mutual_rows(refined.features_src, refined.features_tgt, rows_src, rows_tgt)
+        # the final pass searched every voxel on these features: its first candidates are the nearest neighbours
+        final = refined.dcrm
+        nearest = (final.forward.nearest(len(refined.features_src)), final.backward.nearest(len(refined.features_tgt)))
+        spd = _mutual_rows(refined.features_src, refined.features_tgt, rows_src, rows_tgt, *nearest)
         stage = "rls" if cfg.use_rls else "select"
         timings = (*timings, (stage, time.perf_counter() - start))
         return _labels(pair.source, pair.target, rows_src, rows_tgt, weights, T, pose_score, spd,
@@ -232,7 +254,7 @@ class EyocLabeler:
             )
         except DegenerateCorrespondences as error:
             return PairLabels.failed(f"degenerate geometry: {error}", (("select", matched - start),))
-        spd = _mutual_rows(src_feat, tgt_feat, rls.src_rows, rls.tgt_rows)
+        spd = _mutual_rows(src_feat, tgt_feat, rls.src_rows, rls.tgt_rows, nearest_src=nn[:, 0])
         timings = (("select", matched - start), ("rls", time.perf_counter() - matched))
         return _labels(pair.source, pair.target, rls.src_rows, rls.tgt_rows, rls.weights,
                        rls.T_target_source.cpu().numpy(), rls.pose_score, spd, n_proposals=len(src),

@@ -279,6 +279,13 @@ class DcrmMatches:
     def num_matches(self) -> int:
         return len(self.src_rows)
 
+    def nearest(self, num_rows: int) -> torch.Tensor:
+        """(num_rows,) int64: the first candidate (the feature nearest neighbour) of each query row kept in C_hat,
+        -1 for the other rows of the query cloud."""
+        nearest = torch.full((num_rows,), -1, dtype=torch.int64, device=self.src_rows.device)
+        nearest[self.src_rows] = self.candidates[:, 0]
+        return nearest
+
     @property
     def average_rank(self) -> float:
         """AR of this direction (eq. ar); NaN when C_hat is empty."""

@@ -7,11 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from pipeline.archives import open_archive
 from pipeline.geometry import transform_points
 from pipeline.labeler.base import LabelerOptionsError, labeler_config, make_labeler
-from pipeline.labeler.caesar import ABLATIONS
+from pipeline.labeler.caesar import ABLATIONS, _mutual_rows
+from pipeline.labeler.dcrm import DcrmConfig, pair_cues, run_dcrm
 from pipeline.labeler.inputs import PairInput, prepare_cloud
 from pipeline.labeler.knn import feature_topk
 from pipeline.labeler.runner import PairLabelingRunner, build_teacher
@@ -98,6 +100,33 @@ def test_no_dcrm_scores_labels_the_feature_nn_proposals_with_uniform_weights(arc
     labels = row.labels
     assert labels.status == "ok" and np.all(labels.weights == 1)
     assert labels.ar_before == labels.ar_after == 1 and labels.satr_iterations == 1
+
+
+def test_the_spd_mutual_check_reads_the_final_pass_and_equals_a_search(archive, pairs) -> None:
+    """The labels' mutual-NN check takes each voxel's nearest neighbour from the DCRM pass over every voxel (the
+    first of its candidates) and searches only the voxels that pass dropped: the same mask as searching all."""
+    teacher = build_teacher(None, random_seed=0, small=True)
+    pair = pairs[0]
+    scans = [archive.load(pair.sequence, frame) for frame in (pair.source, pair.target)]
+    source, target = (prepare_cloud(scan.points, teacher, OracleSegmenter()(scan)) for scan in scans)
+    cues = pair_cues(PairInput(source, target), DcrmConfig())
+    plain = run_dcrm(source.features, target.features, cues, DcrmConfig())
+    # a threshold at the median similarity of the forward picks drops query voxels of both directions
+    config = DcrmConfig(similarity_threshold=float(plain.forward.similarities.median()))
+    result = run_dcrm(source.features, target.features, cues, config)
+    assert result.forward.num_matches < source.num_voxels and result.backward.num_matches < target.num_voxels
+    # labels: every source voxel with its nearest target voxel (mutual or not), and as many random pairs
+    _, nearest = feature_topk(source.features, target.features, 1)
+    generator = torch.Generator().manual_seed(0)
+    sizes = (source.num_voxels, target.num_voxels)
+    random_src, random_tgt = (torch.randint(n, (500,), generator=generator) for n in sizes)
+    src_rows = torch.cat([torch.arange(source.num_voxels), random_src])
+    tgt_rows = torch.cat([nearest[:, 0], random_tgt])
+    known = (result.forward.nearest(source.num_voxels), result.backward.nearest(target.num_voxels))
+    assert bool((known[0] < 0).any()) and bool((known[1] < 0).any())
+    searched = _mutual_rows(source.features, target.features, src_rows, tgt_rows)
+    assert 0 < int(searched.sum()) < len(searched)
+    assert torch.equal(_mutual_rows(source.features, target.features, src_rows, tgt_rows, *known), searched)
 
 
 def test_a_pair_too_small_to_label_is_a_failed_row(archive, pairs, tmp_path: Path) -> None:
