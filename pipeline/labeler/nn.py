@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.labeler.base import register_labeler
 from pipeline.labeler.inputs import PairInput, raw_index
-from pipeline.labeler.knn import feature_topk, mutual_mask
+from pipeline.labeler.knn import feature_topk, feature_topk_both, mutual_mask
 from schemas.labels import PairLabels
 
 
@@ -39,12 +39,12 @@ class NearestNeighbourLabeler:
         reason = pair.too_small()
         if reason:
             return PairLabels.failed(reason)
-        sim, nn = feature_topk(src.features, tgt.features, 1)
+        if self.config.mutual:  # both directions from one pass over the similarities
+            (sim, nn), (_, nn_back) = feature_topk_both(src.features, tgt.features, 1)
+        else:
+            sim, nn = feature_topk(src.features, tgt.features, 1)
         sim, nn = sim[:, 0], nn[:, 0]
-        keep = torch.ones_like(sim, dtype=torch.bool)
-        if self.config.mutual:
-            _, nn_back = feature_topk(tgt.features, src.features, 1)
-            keep = mutual_mask(nn, nn_back[:, 0])
+        keep = mutual_mask(nn, nn_back[:, 0]) if self.config.mutual else torch.ones_like(sim, dtype=torch.bool)
         rows = torch.nonzero(keep).flatten()
         rows = rows[torch.argsort(sim[rows], descending=True, stable=True)][: self.config.max_labels]
         weights = ((sim[rows] + 1) / 2).clamp(0, 1).cpu().numpy().astype(np.float32)

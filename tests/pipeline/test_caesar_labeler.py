@@ -14,7 +14,7 @@ from pipeline.geometry import transform_points
 from pipeline.labeler.base import LabelerOptionsError, labeler_config, make_labeler
 from pipeline.labeler.caesar import ABLATIONS, _mutual_rows
 from pipeline.labeler.dcrm import DcrmConfig, pair_cues, run_dcrm
-from pipeline.labeler.inputs import PairInput, prepare_cloud
+from pipeline.labeler.inputs import PairInput, prepare_cloud, raw_index
 from pipeline.labeler.knn import feature_topk
 from pipeline.labeler.runner import PairLabelingRunner, build_teacher
 from pipeline.pairs import pairs_of_archive
@@ -127,6 +127,22 @@ def test_the_spd_mutual_check_reads_the_final_pass_and_equals_a_search(archive, 
     searched = _mutual_rows(source.features, target.features, src_rows, tgt_rows)
     assert 0 < int(searched.sum()) < len(searched)
     assert torch.equal(_mutual_rows(source.features, target.features, src_rows, tgt_rows, *known), searched)
+
+
+def test_the_mutual_feature_nn_labels_are_the_mutual_nearest_neighbours(archive, pairs) -> None:
+    """The feature-NN labeler with ``mutual``: both directions' neighbours from one pass over the similarities give
+    the mutual pairs of a dense argmax (first of tied maxima) both ways."""
+    teacher = build_teacher(None, random_seed=0, small=True)
+    pair = pairs[0]
+    scans = [archive.load(pair.sequence, frame) for frame in (pair.source, pair.target)]
+    source, target = (prepare_cloud(scan.points, teacher, None) for scan in scans)
+    [labels] = make_labeler("nn", {"mutual": True, "max_labels": 10**6}).label_batch([PairInput(source, target)])
+    similarity = source.features @ target.features.T
+    forward, backward = similarity.argmax(dim=1), similarity.argmax(dim=0)
+    rows = torch.nonzero(backward[forward] == torch.arange(source.num_voxels)).flatten()
+    expected = set(zip(raw_index(source, rows).tolist(), raw_index(target, forward[rows]).tolist(), strict=True))
+    assert 0 < len(expected) < source.num_voxels
+    assert set(zip(labels.source_index.tolist(), labels.target_index.tolist(), strict=True)) == expected
 
 
 def test_a_pair_too_small_to_label_is_a_failed_row(archive, pairs, tmp_path: Path) -> None:
