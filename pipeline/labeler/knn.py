@@ -19,6 +19,11 @@ DEFAULT_CHUNK = 256
 # keys per block on the CPU: a 256 x 4096 float32 block (4 MB) is still in cache when the selection reads what the
 # matmul wrote; 1.4x faster at two threads (1.1-1.6x at one, noisy) than whole rows of 28.7k keys, same results
 KEY_BLOCK = 4096
+# both directions from one pass when their queries add up to this many passes: the column kernel reads every column
+# of a block at about 1.3x the row kernel's cost per entry, so at 1.29 passes (SATR's final pass on 11-14k-voxel
+# synthetic pairs) the one pass took as long as the two searches, and at 1.71 (the real scan's 28.7k voxels) 1.23x
+# less; two full directions (2 passes) are the most it can save
+SHARED_PASS_MIN = 1.4
 
 
 def feature_topk(
@@ -56,17 +61,17 @@ def feature_topk_both(
     """``feature_topk(features_a[rows_a], features_b, k)`` and ``feature_topk(features_b[rows_b], features_a, k)``,
     rows (R,) int64 (default every row): the same values and indices.
 
-    On the CPU, when the two directions' queries would cost more than one pass over features_a @ features_b.T
-    (len(rows_a) len(b) + len(rows_b) len(a) >= len(a) len(b)), that one pass gives both: each of its blocks is
-    merged by row for the queries of a and by column for those of b. Its similarities are the separate searches'
-    where the matmul's dot products are symmetric (MKL's are here; a test checks). Otherwise, and for features that
-    are not all finite, the two searches run one after the other.
+    On the CPU, when the two directions' queries add up to ``SHARED_PASS_MIN`` passes over features_a @
+    features_b.T or more (len(rows_a) len(b) + len(rows_b) len(a) against len(a) len(b)), one pass gives both: each
+    of its blocks is merged by row for the queries of a and by column for those of b. Its similarities are the
+    separate searches' where the matmul's dot products are symmetric (MKL's are here; a test checks). Otherwise, and
+    for features that are not all finite, the two searches run one after the other.
     """
     m, n = len(features_a), len(features_b)
     queries_a = torch.arange(m, device=features_a.device) if rows_a is None else rows_a
     queries_b = torch.arange(n, device=features_b.device) if rows_b is None else rows_b
     on_cpu = features_a.device.type == "cpu" and features_a.dtype == features_b.dtype == torch.float32
-    shared = on_cpu and k <= min(m, n) and len(queries_a) * n + len(queries_b) * m >= m * n
+    shared = on_cpu and k <= min(m, n) and len(queries_a) * n + len(queries_b) * m >= SHARED_PASS_MIN * m * n
     if not shared or not (bool(torch.isfinite(features_a).all()) and bool(torch.isfinite(features_b).all())):
         a_to_b = feature_topk(features_a if rows_a is None else features_a[rows_a], features_b, k, chunk)
         return a_to_b, feature_topk(features_b if rows_b is None else features_b[rows_b], features_a, k, chunk)

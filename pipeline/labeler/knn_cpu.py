@@ -6,10 +6,11 @@
   ``GROUP`` keys of a row (a vectorised pass), then only the groups whose maximum beats the row's current k-th value
   are scanned, inserting into a sorted list of k: about 0.5 ns per entry against ``torch.topk``'s 1.6-2.1 (k = 5,
   11.5k keys, one thread on this project's machine).
-- by column (``RunningTopColumns``): the queries are the block's columns, the keys its rows. For a tile of
+- by column (``RunningTopColumns``): the queries are the block's columns, the keys its rows, so that the block a
+  search of a's rows among b's keys writes serves the other direction too (``knn.feature_topk_both``). For a tile of
   ``TILE_ROWS`` keys, each query's maximum over them less its k-th value (vectorised across the queries), then only
-  the tiles that beat it are scanned. A block of keys x queries is the layout MKL's matmul writes fastest here at
-  d = 32 (about 1.2x the queries x keys one at two threads), and this pass reads it faster than the row kernel.
+  the tiles that beat it are scanned: about 1.3x the row kernel's time per entry at two threads. The loop over
+  queries has a fixed length (``COLUMN_PART``): with bounds known only at run time LLVM left it 3x slower.
 
 Order: descending similarity, ties by ascending index (the first key of equal similarities first). The
 similarities are the blocks' own values (torch's matmul), so they equal ``torch.topk``'s exactly. A query's keys
@@ -23,7 +24,7 @@ from functools import partial
 
 import numpy as np
 import torch
-from numba import prange
+from numba import njit, prange
 
 from pipeline.kernels import Kernel
 
@@ -32,6 +33,21 @@ TILE_ROWS = 8  # keys per tile of the column kernel: a query scans a tile about 
 COLUMN_PART = 128  # queries per thread's share of a block in the column kernel
 # fast-math flags that let LLVM vectorise the maxima but keep infinities (the empty list's threshold)
 _FAST = {"nsz", "reassoc", "arcp", "contract"}
+
+
+@njit(inline="always")
+def _insert(best, where, filled, x, index):
+    """Put key ``index`` of similarity x into the descending list best, where (k,), whose first ``filled`` places are
+    taken, the last one dropped when all are; returns the places taken after it."""
+    k = best.shape[0]
+    p = min(filled, k - 1)
+    while p > 0 and best[p - 1] < x:  # strict: an equal earlier key stays first
+        best[p] = best[p - 1]
+        where[p] = where[p - 1]
+        p -= 1
+    best[p] = x
+    where[p] = index
+    return min(filled + 1, k)
 
 
 @partial(Kernel, fastmath=_FAST)
@@ -61,14 +77,7 @@ def _merge_top_rows(block, first_column, active, maxima, values, indices):
             for c in range(g * GROUP, min((g + 1) * GROUP, width)):
                 x = row[c]
                 if filled < k or x > threshold:
-                    p = min(filled, k - 1)
-                    while p > 0 and best[p - 1] < x:  # strict: an equal earlier key stays first
-                        best[p] = best[p - 1]
-                        where[p] = where[p - 1]
-                        p -= 1
-                    best[p] = x
-                    where[p] = c + first_column
-                    filled = min(filled + 1, k)
+                    filled = _insert(best, where, filled, x, c + first_column)
                     threshold = best[k - 1]
 
 
@@ -111,14 +120,7 @@ def _merge_top_columns(block, first_row, thresholds, leads, values, indices):
                 for r in range(first, last):  # ascending keys: an equal earlier key stays first
                     x = block[r, c]
                     if filled < k or x > thresholds[c]:
-                        p = min(filled, k - 1)
-                        while p > 0 and best[p - 1] < x:
-                            best[p] = best[p - 1]
-                            where[p] = where[p - 1]
-                            p -= 1
-                        best[p] = x
-                        where[p] = first_row + r
-                        filled = min(filled + 1, k)
+                        filled = _insert(best, where, filled, x, first_row + r)
                         if filled == k:
                             thresholds[c] = best[k - 1]
 
