@@ -279,6 +279,22 @@ class DcrmMatches:
     def num_matches(self) -> int:
         return len(self.src_rows)
 
+    def of_queries(self, query_rows: torch.Tensor) -> DcrmMatches:
+        """The matches of the queries ``query_rows`` (Q,) int64 only: what a pass that queried just them gives (each
+        query's reselection depends on nothing else), for rows in the order of ``src_rows`` (ascending after a
+        pass over every voxel, as sampled query rows are)."""
+        keep = torch.isin(self.src_rows, query_rows)
+        return DcrmMatches(
+            src_rows=self.src_rows[keep],
+            tgt_rows=self.tgt_rows[keep],
+            ranks=self.ranks[keep],
+            scores=self.scores[keep],
+            similarities=self.similarities[keep],
+            candidates=self.candidates[keep],
+            candidate_scores=self.candidate_scores[keep],
+            num_queries=len(query_rows),
+        )
+
     def nearest(self, num_rows: int) -> torch.Tensor:
         """(num_rows,) int64: the first candidate (the feature nearest neighbour) of each query row kept in C_hat,
         -1 for the other rows of the query cloud."""
@@ -297,6 +313,11 @@ class DcrmResult:
     forward: DcrmMatches  # P -> Q: src_rows index the source cloud
     backward: DcrmMatches  # Q -> P: src_rows index the target cloud
     average_rank: float  # AR over the pairs of both directions together; NaN when both are empty
+
+    def of_queries(self, query_rows: tuple[torch.Tensor, torch.Tensor]) -> DcrmResult:
+        """The matches of the queries (source rows, target rows) only (``DcrmMatches.of_queries``)."""
+        forward, backward = self.forward.of_queries(query_rows[0]), self.backward.of_queries(query_rows[1])
+        return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
 
     def proposals(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """C_tilde as (source rows, target rows, c), both directions united, a pair found twice kept once."""

@@ -456,7 +456,7 @@ def refine_batch(
     history = [_batch_rank(results)]
     refined = teacher
     losses: list[float] = []
-    iterations, converged = 0, False
+    iterations, converged, last = 0, False, False
     while iterations < config.max_iterations:
         # M-step: C_hat and the candidate sets fixed
         start = time.perf_counter()
@@ -472,27 +472,40 @@ def refine_batch(
         losses.append(float(loss.detach()))
         iterations += 1
         timings.append(("satr_m_step", time.perf_counter() - start))
-        # E-step: DCRM on the refined features of every voxel, the adapter frozen
+        # E-step: the refined features of every voxel, the adapter frozen, then DCRM on the sampled queries. After
+        # the last M-step allowed the loop ends whatever AR does, so that E-step's DCRM is the final pass over every
+        # voxel, and the stop rule's AR is taken on the sampled queries of it
+        last = iterations == config.max_iterations
         start = time.perf_counter()
         with torch.no_grad():
             h_g = _residual_everywhere(module, stacked)
             refined = _split(module.refine_unit(stacked.features_geo, h_g), stacked)
-        results = _dcrm_all(refined, pair_cue_list, dcrm_config, queries)
-        timings.append(("satr_e_step", time.perf_counter() - start))
-        history.append(_batch_rank(results))
+        if last:
+            timings.append(("satr_e_step", time.perf_counter() - start))
+            start = time.perf_counter()
+            results = _dcrm_all(refined, pair_cue_list, dcrm_config, [None] * len(batch))
+            timings.append(("dcrm", time.perf_counter() - start))
+            history.append(
+                _batch_rank([r if q is None else r.of_queries(q) for r, q in zip(results, queries, strict=True)])
+            )
+        else:
+            results = _dcrm_all(refined, pair_cue_list, dcrm_config, queries)
+            timings.append(("satr_e_step", time.perf_counter() - start))
+            history.append(_batch_rank(results))
         if _settled(history[-2], history[-1], config.ar_tolerance):
             converged = True
             break
-    # the final pass over every voxel gives C_tilde: the last E-step ran on these features, so only the voxels
-    # it did not query are searched (pairs whose E-steps queried every voxel keep theirs)
-    start = time.perf_counter()
-    results = [
-        result if rows is None else complete_dcrm(features_src, features_tgt, cue, dcrm_config, result, rows)
-        for (features_src, features_tgt), cue, rows, result in zip(
-            refined, pair_cue_list, queries, results, strict=True
-        )
-    ]
-    timings.append(("dcrm", time.perf_counter() - start))
+    if not last:
+        # the final pass over every voxel gives C_tilde: the last E-step ran on these features, so only the voxels
+        # it did not query are searched (pairs whose E-steps queried every voxel keep theirs)
+        start = time.perf_counter()
+        results = [
+            result if rows is None else complete_dcrm(features_src, features_tgt, cue, dcrm_config, result, rows)
+            for (features_src, features_tgt), cue, rows, result in zip(
+                refined, pair_cue_list, queries, results, strict=True
+            )
+        ]
+        timings.append(("dcrm", time.perf_counter() - start))
     pairs = tuple(
         SatrPairResult(features_src, features_tgt, result, ar, result.average_rank)
         for (features_src, features_tgt), result, ar in zip(refined, results, ar_before, strict=True)

@@ -11,6 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from pipeline.labeler import satr
 from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, average_rank_gt, dcrm, inlier_ratio, pair_cues, run_dcrm
 from pipeline.labeler.inputs import PairInput
 from pipeline.labeler.satr import (
@@ -31,6 +32,7 @@ from pipeline.rows import take_rows
 from pipeline.segmentation.oracle import OracleSegmenter
 from pipeline.sparse import CoordinateManager
 from tests.pipeline.test_dcrm import (
+    MATCH_FIELDS,
     VOXEL_M,
     build_pair,
     clustered_features,
@@ -379,6 +381,36 @@ def test_sampled_e_and_m_steps_lower_ar_like_the_full_ones(noisy_pair):
         assert pair_result.dcrm.forward.num_queries == noisy_pair.source.num_voxels, name  # the final pass
     assert runs["sampled"].pairs[0].ar_before == runs["sampled"].ar_history[0]
     assert abs(runs["full"].pairs[0].ar_after - runs["sampled"].pairs[0].ar_after) < 0.2
+
+
+def test_after_the_last_m_step_allowed_the_e_step_is_the_final_pass(noisy_pair, monkeypatch):
+    """The loop ends after its last M-step whatever AR does, so that E-step's DCRM queries every voxel and is the
+    final pass (nothing is completed after it): C_tilde is DCRM over every voxel of the final features, and the
+    stop rule's last AR is still the sampled queries'."""
+    calls = []
+    dcrm_all = satr._dcrm_all
+
+    def recording(features, cues, config, queries):
+        calls.append(list(queries))
+        return dcrm_all(features, cues, config, queries)
+
+    monkeypatch.setattr(satr, "_dcrm_all", recording)
+    monkeypatch.setattr(satr, "complete_dcrm", lambda *args: pytest.fail("completed a pass over every voxel"))
+    config = SatrConfig(max_iterations=2, steps_per_iteration=3, ar_tolerance=0.0, query_sample=1000,
+                        training_queries=300, reconstruction_sample=100)  # fmt: skip
+    result = refine_batch([noisy_pair], config, SEMANTIC_DCRM, torch.Generator().manual_seed(0))
+    assert result.iterations == 2 and not result.converged
+    [sample] = calls[0]  # E-step 0 on the teacher: the sampled queries
+    assert sample is not None and calls[-1] == [None] and len(calls) == 3
+    [pair_result] = result.pairs
+    features, cues = (pair_result.features_src, pair_result.features_tgt), pair_cues(noisy_pair, SEMANTIC_DCRM)
+    full = run_dcrm(*features, cues, SEMANTIC_DCRM)
+    for got, expected in ((pair_result.dcrm.forward, full.forward), (pair_result.dcrm.backward, full.backward)):
+        for name in MATCH_FIELDS:
+            assert torch.equal(getattr(got, name), getattr(expected, name)), name
+    assert pair_result.ar_after == full.average_rank
+    assert result.ar_history[-1] == run_dcrm(*features, cues, SEMANTIC_DCRM, sample).average_rank != full.average_rank
+    assert result.seconds("dcrm") > 0
 
 
 @pytest.mark.parametrize("train_mode", [False, True])
