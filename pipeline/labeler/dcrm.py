@@ -279,11 +279,9 @@ class DcrmMatches:
     def num_matches(self) -> int:
         return len(self.src_rows)
 
-    def of_queries(self, query_rows: torch.Tensor) -> DcrmMatches:
-        """The matches of the queries ``query_rows`` (Q,) int64 only: what a pass that queried just them gives (each
-        query's reselection depends on nothing else), for rows in the order of ``src_rows`` (ascending after a
-        pass over every voxel, as sampled query rows are)."""
-        keep = torch.isin(self.src_rows, query_rows)
+    def take(self, keep: torch.Tensor, num_queries: int | None = None) -> DcrmMatches:
+        """The matches at ``keep`` (indices or a bool mask over the matches), of ``num_queries`` queries (default:
+        this pass's)."""
         return DcrmMatches(
             src_rows=self.src_rows[keep],
             tgt_rows=self.tgt_rows[keep],
@@ -292,8 +290,14 @@ class DcrmMatches:
             similarities=self.similarities[keep],
             candidates=self.candidates[keep],
             candidate_scores=self.candidate_scores[keep],
-            num_queries=len(query_rows),
+            num_queries=self.num_queries if num_queries is None else num_queries,
         )
+
+    def of_queries(self, query_rows: torch.Tensor) -> DcrmMatches:
+        """The matches of the queries ``query_rows`` (Q,) int64 only: what a pass that queried just them gives (each
+        query's reselection depends on nothing else), for rows in the order of ``src_rows`` (ascending after a
+        pass over every voxel, as sampled query rows are)."""
+        return self.take(torch.isin(self.src_rows, query_rows), len(query_rows))
 
     def nearest(self, num_rows: int) -> torch.Tensor:
         """(num_rows,) int64: the first candidate (the feature nearest neighbour) of each query row kept in C_hat,

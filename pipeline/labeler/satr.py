@@ -24,7 +24,7 @@ import itertools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
@@ -534,17 +534,7 @@ def _training_subset(result: DcrmResult, size: int, generator: torch.Generator) 
     def subset(matches: DcrmMatches) -> DcrmMatches:
         if size == 0 or matches.num_matches <= size:
             return matches
-        keep = torch.randperm(matches.num_matches, generator=generator)[:size].to(matches.src_rows.device)
-        return replace(
-            matches,
-            src_rows=matches.src_rows[keep],
-            tgt_rows=matches.tgt_rows[keep],
-            ranks=matches.ranks[keep],
-            scores=matches.scores[keep],
-            similarities=matches.similarities[keep],
-            candidates=matches.candidates[keep],
-            candidate_scores=matches.candidate_scores[keep],
-        )
+        return matches.take(torch.randperm(matches.num_matches, generator=generator)[:size].to(matches.src_rows.device))
 
     return DcrmResult(subset(result.forward), subset(result.backward), result.average_rank)
 
