@@ -78,32 +78,37 @@ def feature_topk_both(
     active_a = np.zeros(m, dtype=np.bool_)
     active_a[queries_a.numpy()] = True
     b_to_a = RunningTopColumns(n, k, queries_b.numpy())
-    width = min(KEY_BLOCK, n)
-    buffer = features_a.new_empty(min(chunk, m) * width)
+    buffer = features_a.new_empty(min(chunk, m) * min(KEY_BLOCK, n))  # every block's similarities
     sims, idx = [], []
     for first in range(0, m, chunk):
-        rows = features_a[first : first + chunk]
-        top = RunningTop(len(rows), k, width)
-        for first_key in range(0, n, width):
-            part = features_b[first_key : first_key + width]
-            block = torch.mm(rows, part.T, out=buffer[: len(rows) * len(part)].view(len(rows), len(part)))
-            top.merge(block, first_key, active=active_a[first : first + chunk])
-            b_to_a.merge(block, first, first_key)
-        values, indices = top.result()
+        rows = slice(first, first + chunk)
+        values, indices = _top_cpu(features_a[rows], features_b, k, buffer, active_a[rows], b_to_a, first)
         sims.append(values)
         idx.append(indices)
     return (torch.cat(sims)[queries_a], torch.cat(idx)[queries_a]), b_to_a.result()
 
 
-def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int, buffer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _top_cpu(
+    rows: torch.Tensor,
+    keys: torch.Tensor,
+    k: int,
+    buffer: torch.Tensor,
+    active: np.ndarray | None = None,
+    columns: RunningTopColumns | None = None,
+    first_row: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The top k of rows @ keys.T (float32, CPU), ``KEY_BLOCK`` keys at a time, each block written into ``buffer``
-    (at least len(rows) x KEY_BLOCK entries)."""
+    (at least len(rows) x KEY_BLOCK entries); only the rows with ``active`` True (default all) are ranked. With
+    ``columns``, each block is merged by column too, the rows being its keys first_row .. first_row + len(rows) - 1
+    (``feature_topk_both``)."""
     width = min(KEY_BLOCK, len(keys))
     top = RunningTop(len(rows), k, width)
     for first in range(0, len(keys), width):
         part = keys[first : first + width]
         block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
-        top.merge(torch.mm(rows, part.T, out=block), first)
+        top.merge(torch.mm(rows, part.T, out=block), first, active)
+        if columns is not None:
+            columns.merge(block, first_row, first)
     return top.result()
 
 
