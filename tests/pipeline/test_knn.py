@@ -67,7 +67,9 @@ def test_ties_keep_the_first_index_and_infinities_are_ranked(kernel: str) -> Non
         ],
         dtype=np.float32,
     )
-    for k in (1, 3, 4):
+    if kernel == "by column":  # whole parts of queries, screened by their vectorised path (k 12: lists still short)
+        rows = np.tile(rows, (COLUMN_PART // 2, 1))
+    for k in (1, 3, 4, 12):
         values, indices = KERNELS[kernel](torch.from_numpy(rows), k)
         expected_values, expected_indices = stable_top(rows, k)
         np.testing.assert_array_equal(indices.numpy(), expected_indices)
