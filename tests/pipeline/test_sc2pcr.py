@@ -30,6 +30,7 @@ from pipeline.labeler.sc2pcr import (
     second_order_compatibility,
     weighted_svd,
 )
+from pipeline.labeler.sc2pcr_cpu import HYPOTHESIS_PART
 from pipeline.metrics import pose_errors
 from pipeline.pairs import pairs_of_archive, with_ground_truth
 from pipeline.registration import Features, Fpfh, RansacConfig, make_estimator
@@ -277,17 +278,20 @@ def test_the_default_sc2_path_follows_the_share_of_hard_entries():
 
 
 def test_inlier_counts_match_the_consensus_masks():
+    """Counts and weight sums of each hypothesis, the sums in ascending correspondence order (a sequential float64
+    sum, bit for bit), over more hypotheses than one vectorised part and a last part filled with padding."""
     rng = np.random.default_rng(14)
     src, tgt, T, _ = _planted(rng, 500, 0.5, noise_m=0.3)
-    Ts = torch.from_numpy(np.stack([T, random_rigid(rng), np.eye(4), T]))
+    others = [random_rigid(rng, 3.0, 0.5) @ T for _ in range(HYPOTHESIS_PART + 3)]
+    Ts = torch.from_numpy(np.stack([T, random_rigid(rng), np.eye(4), T, *others]))
     p, q = _as_torch(src, tgt)
     weights = torch.from_numpy(rng.random(500))
     mask = consensus(Ts, p, q, 0.6)
     counts, sums = inlier_counts(Ts, p, q, 0.6, weights)
-    assert counts.dtype == torch.int64 and sums.dtype == torch.float64
+    assert counts.dtype == torch.int64 and sums.dtype == torch.float64 and counts.shape == (len(Ts),)
     np.testing.assert_array_equal(counts.numpy(), mask.sum(dim=1).numpy())
-    np.testing.assert_allclose(sums.numpy(), (mask.double() @ weights).numpy(), rtol=1e-12)
-    assert 100 < counts[0] < 500 and counts[0] == counts[3]
+    np.testing.assert_array_equal(sums.numpy(), np.cumsum(mask.double().numpy() * weights.numpy(), axis=1)[:, -1])
+    assert 100 < counts[0] < 500 and counts[0] == counts[3] and len(set(counts[4:].tolist())) > 10
     np.testing.assert_array_equal(inlier_counts(Ts[0], p, q, 0.6)[1].numpy(), counts[:1].double().numpy())
 
 
