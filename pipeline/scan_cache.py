@@ -151,14 +151,19 @@ class ScanCache:
     def entry_path(self, content_hash: str) -> str:
         return objstore.join(self.key_dir, content_hash[:2], content_hash + ENTRY_SUFFIX)
 
-    def cues(self, scan: Scan) -> VoxelCues:
-        """The scan's cues at ``voxelize(scan.points, voxel_size)``; a bad entry is logged, recomputed, replaced."""
+    def cues(self, scan: Scan, voxel_to_point: np.ndarray | None = None) -> VoxelCues:
+        """The scan's cues at ``voxelize(scan.points, voxel_size)``; a bad entry is logged, recomputed, replaced.
+
+        ``voxel_to_point`` (M,) int64: that voxelisation's map, when the caller has it (the labeler's runner
+        voxelises every scan for the teacher). An entry's map is then compared with it, not checked against the
+        points (``is_voxelisation``, about 18 ms at KITTI size), and a miss computes at it.
+        """
         if not scan.content_hash:
             raise ValueError(f"{scan.scan_id}: a scan without a content hash cannot be cached")
         path = self.entry_path(scan.content_hash)
         data = _read_bytes(path) if _exists(path) else None
         if data is not None:
-            cues, problem = self._decode(data, scan)
+            cues, problem = self._decode(data, scan, voxel_to_point)
             if cues is not None:
                 self.counters.hits += 1
                 self.counters.bytes_read += len(data)
@@ -167,7 +172,9 @@ class ScanCache:
             self.counters.replaced += 1
         else:
             self.counters.misses += 1
-        cues = self._compute(scan, voxelize(scan.points, self.voxel_size).voxel_to_point.numpy())
+        if voxel_to_point is None:
+            voxel_to_point = voxelize(scan.points, self.voxel_size).voxel_to_point.numpy()
+        cues = self._compute(scan, voxel_to_point)
         data = self._encode(cues, scan)
         self._write_key_file()
         _write_atomic(path, data)
@@ -218,8 +225,9 @@ class ScanCache:
         np.savez(buffer, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)  # type: ignore[arg-type]
         return buffer.getvalue()
 
-    def _decode(self, data: bytes, scan: Scan) -> tuple[VoxelCues | None, str]:
-        """(cues, "") when the entry passes every check, else (None, what failed)."""
+    def _decode(self, data: bytes, scan: Scan, voxelisation: np.ndarray | None = None) -> tuple[VoxelCues | None, str]:
+        """(cues, "") when the entry passes every check, else (None, what failed); ``voxelisation``: the scan's
+        voxel map when known (see ``cues``)."""
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as entry:
                 if set(entry.files) != {"meta", *ARRAYS}:
@@ -248,7 +256,11 @@ class ScanCache:
         if meta.get("digest") != _digest(arrays):
             return None, "digest mismatch (the arrays' bytes changed)"
         voxel_to_point = arrays["voxel_to_point"].astype(np.int64)
-        if not is_voxelisation(scan.points, self.voxel_size, voxel_to_point):
+        if not (
+            is_voxelisation(scan.points, self.voxel_size, voxel_to_point)
+            if voxelisation is None
+            else np.array_equal(voxel_to_point, voxelisation)
+        ):
             return None, f"its voxel map is not this scan's voxelisation at {self.voxel_size} m"
         cues = VoxelCues(
             voxel_to_point=voxel_to_point,

@@ -13,7 +13,7 @@ import torch
 
 from pipeline.fcgf import ResUNetBN2C
 from pipeline.segmentation.base import SegmenterOutput
-from pipeline.sparse import SparseTensor, voxelize
+from pipeline.sparse import SparseTensor, Voxelization, voxelize
 
 
 @dataclass(frozen=True)
@@ -79,13 +79,16 @@ def prepare_cloud(
     semantics: SegmenterOutput | None,
     device: torch.device | str = "cpu",
     cues: VoxelCues | None = None,
+    voxels: Voxelization | None = None,
 ) -> CloudInput:
-    """Voxelise ``points`` (N, 3) at the teacher's voxel size, run the teacher in eval mode, attach F_sem.
+    """Voxelise ``points`` (N, 3) at the teacher's voxel size (or take ``voxels``, that voxelisation on
+    ``device``), run the teacher in eval mode, attach F_sem.
 
     F_sem comes from ``semantics`` (per raw point) or, precomputed at these voxels, from ``cues`` (which also
     carry the saliency); a ``cues`` whose voxels are not this voxelisation's raises ValueError.
     """
-    voxels = voxelize(points, teacher.config.voxel_size, device=device)
+    if voxels is None:
+        voxels = voxelize(points, teacher.config.voxel_size, device=device)
     ones = torch.ones(len(voxels.coords), teacher.config.in_channels, device=device)
     was_training = teacher.training
     teacher.eval()

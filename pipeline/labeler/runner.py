@@ -21,6 +21,7 @@ from pipeline.labeler.confidence import with_confidence
 from pipeline.labeler.inputs import CloudInput, PairInput, VoxelCues, prepare_cloud
 from pipeline.scan_cache import ScanCache
 from pipeline.segmentation.base import Segmenter, SegmenterError, SegmenterOutput
+from pipeline.sparse import voxelize
 from schemas.labels import PairLabels
 from schemas.scan import Scan, ScanPair
 
@@ -99,17 +100,22 @@ class PairLabelingRunner:
 
     def _prepare(self, source: Scan, target: Scan) -> tuple[PairInput, tuple[tuple[str, float], ...]]:
         start = time.perf_counter()
+        scans = (source, target)
+        voxels = [voxelize(scan.points, self.teacher.config.voxel_size, device=self.device) for scan in scans]
+        voxelised = time.perf_counter()
         semantics: list[SegmenterOutput | None] = [None, None]
         cues: list[VoxelCues | None] = [None, None]
         if self.labeler.needs_semantics and self.cache is not None:
-            cues = [self.cache.cues(source), self.cache.cues(target)]
+            # the cache's voxels are the teacher's (checked in __init__): its entries are compared with these maps
+            maps = [v.voxel_to_point.cpu().numpy() for v in voxels]
+            cues = [self.cache.cues(scan, m) for scan, m in zip(scans, maps, strict=True)]
         elif self.labeler.needs_semantics and self.segmenter is not None:
             semantics = [self.segmenter(source), self.segmenter(target)]
         segmented = time.perf_counter()
         clouds: list[CloudInput] = [
-            prepare_cloud(scan.points, self.teacher, sem, self.device, cues=cue)
-            for scan, sem, cue in zip((source, target), semantics, cues, strict=True)
+            prepare_cloud(scan.points, self.teacher, sem, self.device, cues=cue, voxels=v)
+            for scan, sem, cue, v in zip(scans, semantics, cues, voxels, strict=True)
         ]
         described = time.perf_counter()
-        timings = (("segment", segmented - start), ("describe", described - segmented))
+        timings = (("segment", segmented - voxelised), ("describe", described - segmented + voxelised - start))
         return PairInput(clouds[0], clouds[1]), timings

@@ -145,19 +145,23 @@ def other_scan(path: Path) -> None:
     "corrupt",
     [truncate, flip_bytes, wrong_shape, wrong_version, wrong_voxel_map, wrong_dtype, missing_array, other_scan],
 )
-def test_a_bad_entry_is_recomputed_replaced_and_counted(tmp_path, oracle, scan, corrupt) -> None:
+@pytest.mark.parametrize("known_map", [False, True], ids=["checked", "compared"])
+def test_a_bad_entry_is_recomputed_replaced_and_counted(tmp_path, oracle, scan, corrupt, known_map) -> None:
+    """Also when the caller gives the scan's voxel map (the labeler's runner), which the entry's is compared with."""
+    voxel_to_point = voxelize(scan.points, VOXEL).voxel_to_point.numpy() if known_map else None
     good = new_cache(tmp_path, oracle)
     expected = good.cues(scan)
     path = Path(good.entry_path(scan.content_hash))
     corrupt(path)
     cache = new_cache(tmp_path, oracle)
-    cues = cache.cues(scan)
+    cues = cache.cues(scan, voxel_to_point)
     assert (cache.counters.replaced, cache.counters.hits, cache.counters.misses) == (1, 0, 0)
     np.testing.assert_array_equal(cues.sem_embeddings, expected.sem_embeddings)
     np.testing.assert_array_equal(cues.voxel_to_point, expected.voxel_to_point)
     after = new_cache(tmp_path, oracle)
-    after.cues(scan)
+    hit = after.cues(scan, voxel_to_point)
     assert after.counters.hits == 1  # the replacement is a valid entry
+    np.testing.assert_array_equal(hit.saliency, expected.saliency)
 
 
 def test_is_voxelisation_accepts_exactly_the_voxelisers_map(scan) -> None:
