@@ -138,12 +138,13 @@ def test_compatibility_matches_numpy(fused):
 
 
 def test_the_fused_kernel_agrees_with_the_torch_blocks_on_a_real_scan(koide):
-    """Both paths at 3000 correspondences of real voxels (distances up to ~100 m): SC to float32 rounding, the
-    masks equal except within that rounding of a threshold, the NMS pairs (row-major order) equal."""
+    """Both paths at 3003 correspondences of real voxels (distances up to ~100 m): SC to float32 rounding, the
+    masks equal except within that rounding of a threshold, the NMS pairs (row-major order) equal (3003 rows: the
+    NMS kernel's last 8-byte word of marks is part padding)."""
     source, _, _ = koide
     rng = np.random.default_rng(12)
     voxels = source[voxel_downsample_indices(source, 0.3)]
-    src, tgt, _, _ = _planted(rng, 3000, 0.8, noise_m=0.1, points=voxels)
+    src, tgt, _, _ = _planted(rng, 3003, 0.8, noise_m=0.1, points=voxels)
     src[1::7] = src[::7][: len(src[1::7])] + 0.01  # close source pairs for the NMS lists
     p, q = _as_torch(src.astype(np.float32), tgt.astype(np.float32))
     fused, blocks = compatibility(p, q, 0.6, 0.1, fused=True), compatibility(p, q, 0.6, 0.1, fused=False)
