@@ -13,16 +13,18 @@ import torch
 
 from pipeline.labeler.knn_cpu import RunningTop, RunningTopColumns
 
-# query rows per matmul: 256 x 20k float32 similarities (20 MB) stay in cache for topk; 4096-row blocks (320 MB)
-# made matmul + top-5 about 1.7x slower on this project's CPU machine (one thread, 20k x 20k, d = 32)
-DEFAULT_CHUNK = 256
-# keys per block on the CPU: a 256 x 4096 float32 block (4 MB) is still in cache when the selection reads what the
-# matmul wrote; 1.4x faster at two threads (1.1-1.6x at one, noisy) than whole rows of 28.7k keys, same results
-KEY_BLOCK = 4096
+# query rows per matmul, and keys per block on the CPU: each 2048 x 1024 float32 block (8 MB) is still in cache when
+# the selection reads what the matmul wrote. MKL's product over d = 32 runs at about 150 GFLOP/s on this block shape
+# against 113 on 256 x 4096 (the same 4 MB; two threads on this project's CPU machine), and a sampled E-step's
+# search (4096 queries per direction) took 1.1-1.9x less than with 256 x 4096 blocks, the shared pass 1.1-1.2x
+# (real and synthetic KITTI-size pairs, teacher features, same results). Off the CPU a chunk's similarities to
+# every key are one (2048, keys) matrix
+DEFAULT_CHUNK = 2048
+KEY_BLOCK = 1024
 # both directions from one pass when their queries add up to this many passes: the column kernel reads every column
-# of a block at about 1.3x the row kernel's cost per entry, so at 1.29 passes (SATR's final pass on 11-14k-voxel
-# synthetic pairs) the one pass took as long as the two searches, and at 1.71 (the real scan's 28.7k voxels) 1.23x
-# less; two full directions (2 passes) are the most it can save
+# of a block at about 1.3x the row kernel's cost per entry, so at 1.3-1.45 passes (SATR's final pass on 11-18k-voxel
+# synthetic pairs) the one pass took as long as the two searches, and at 1.54-1.72 (the real scan's 28.7k voxels)
+# 1.1-1.2x less; two full directions (2 passes) are the most it can save
 SHARED_PASS_MIN = 1.4
 
 
