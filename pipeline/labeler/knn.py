@@ -14,11 +14,11 @@ import torch
 from pipeline.labeler.knn_cpu import RunningTop, RunningTopColumns
 
 # query rows per matmul, and keys per block on the CPU: each 2048 x 1024 float32 block (8 MB) is still in cache when
-# the selection reads what the matmul wrote. MKL's product over d = 32 runs at about 150 GFLOP/s on this block shape
-# against 113 on 256 x 4096 (the same 4 MB; two threads on this project's CPU machine), and a sampled E-step's
-# search (4096 queries per direction) took 1.1-1.9x less than with 256 x 4096 blocks, the shared pass 1.1-1.2x
-# (real and synthetic KITTI-size pairs, teacher features, same results). Off the CPU a chunk's similarities to
-# every key are one (2048, keys) matrix
+# the selection reads what the matmul wrote. MKL's product over d = 32 ran at 143-150 GFLOP/s on blocks of 1024-2048
+# rows against 113 on 256 x 4096 (two threads on this project's CPU machine), and a sampled E-step's search (4096
+# queries per direction) took 1.1-1.9x less than with 256 x 4096 blocks, the shared pass 1.1-1.2x (real and
+# synthetic KITTI-size pairs, teacher features, same results). Off the CPU a chunk's similarities to every key are
+# one (2048, keys) matrix
 DEFAULT_CHUNK = 2048
 KEY_BLOCK = 1024
 # both directions from one pass when their queries add up to this many passes: the column kernel reads every column
