@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.labeler.knn import feature_topk, mutual_mask
 from pipeline.labeler.sc2pcr_cpu import (
+    PositiveEntries,
     compatibility_cpu,
     consensus_counts_cpu,
     second_order_sparse_cpu,
@@ -45,6 +47,7 @@ _BLOCK_ELEMENTS = 1 << 21  # float32 entries per block of the N x N first-order 
 _MATCH_CHUNK = 1024  # query rows per float64 similarity block: 1024 x 8000 is 66 MB
 _SPARSE_BELOW = 0.25  # hard entries share below which bit-packed SC2 beats the VNNI int8 product (1 thread)
 _DENSITY_SAMPLE_ROWS = 128  # seed rows that estimate that share
+_SPARSE_SC_BELOW = 0.15  # positive SC share below which the power iteration reads SC's positive entries alone
 
 
 class DegenerateCorrespondences(ValueError):
@@ -86,6 +89,7 @@ class Compatibility:
     hard: torch.Tensor  # (N, N) bool C < d
     hard_tight: torch.Tensor  # (N, N) bool C < d / 2
     source_near: torch.Tensor  # (E, 2) int64 rows (i, j), i != j, with ||p_i - p_j|| < near_radius_m
+    sc_positive: torch.Tensor | None = None  # (N,) int64 positive SC entries per row (the fused CPU pass counts them)
 
 
 @dataclass(frozen=True)
@@ -194,16 +198,40 @@ def leading_eigenvector(M: torch.Tensor, iterations: int) -> torch.Tensor:
     """
     batched = M.ndim == 3
     mat = M if batched else M[None]
-    vec = torch.ones(mat.shape[0], mat.shape[1], 1, dtype=mat.dtype, device=mat.device)
+    vec = _power_iteration(
+        lambda v: torch.bmm(mat, v[..., None])[..., 0], (mat.shape[0], mat.shape[1]), mat, iterations
+    )
+    return vec if batched else vec[0]
+
+
+def sc_leading_eigenvector(compat: Compatibility, iterations: int, reuse: bool = False) -> torch.Tensor:
+    """(N,) ``leading_eigenvector`` of compat.sc, from its positive entries alone where the fused CPU pass counted
+    them and fewer than ``_SPARSE_SC_BELOW`` of the entries are positive (most correspondences outliers).
+
+    The sparse product sums in float64, the dense one is MKL's float32: the two agree to float32 rounding.
+    ``reuse``: the positive entries go into this thread's reusable memory (``sc2pcr_cpu.PairBuffers``).
+    """
+    n, counts = len(compat.sc), compat.sc_positive
+    if counts is None or int(counts.sum()) >= _SPARSE_SC_BELOW * n * n:
+        return leading_eigenvector(compat.sc, iterations)
+    positive = PositiveEntries(compat.sc, counts, thread_buffers() if reuse else None)
+    return _power_iteration(lambda v: (positive @ v[0])[None], (1, n), compat.sc, iterations)[0]
+
+
+def _power_iteration(
+    product: Callable[[torch.Tensor], torch.Tensor], shape: tuple[int, int], like: torch.Tensor, iterations: int
+) -> torch.Tensor:
+    """(B, n) unit vectors v <- M v / |M v| from ones, ``product`` (B, n) -> (B, n) being M v; stops early
+    once v no longer changes (torch.allclose)."""
+    vec = torch.ones(shape, dtype=like.dtype, device=like.device)
     for _ in range(iterations):
-        nxt = torch.bmm(mat, vec)
+        nxt = product(vec)
         nxt = nxt / (torch.linalg.vector_norm(nxt, dim=1, keepdim=True) + 1e-6)
         converged = torch.allclose(nxt, vec)
         vec = nxt
         if converged:
             break
-    out = vec[..., 0]
-    return out if batched else out[0]
+    return vec
 
 
 def pick_seeds(scores: torch.Tensor, source_near: torch.Tensor, max_seeds: int) -> torch.Tensor:
@@ -316,7 +344,7 @@ def generate_hypotheses(
     n, d = len(p), config.compatibility_m
     compat = compatibility(p, q, d, config.nms_radius_m, reuse=True)  # used within this call only
     # seeds: confident (leading eigenvector of SC) and spread out (NMS in the source)
-    confidence = leading_eigenvector(compat.sc, config.power_iterations)
+    confidence = sc_leading_eigenvector(compat, config.power_iterations, reuse=True)
     seeds = pick_seeds(confidence, compat.source_near, max(1, int(n * config.seed_ratio)))
     sc2 = second_order_compatibility(compat.hard, compat.hard_tight, seeds, config.chunk_rows)
     # first stage: the k1 most SC2-compatible rows of each seed, the seed itself first

@@ -8,6 +8,8 @@
 - ``second_order_sparse_cpu``: SC2 = popcount(tight_r AND tight_j) on bit-packed rows, only where hard[r, j];
   exact integer counts like the dense int8 product; cheaper than that below about a quarter of hard entries where
   the CPU has VNNI, and at any density where it has not (``sc2pcr.fast_int8_products``).
+- ``PositiveEntries``: SC's positive entries by row (CSR), for the power iteration of its leading eigenvector where
+  most entries are zero.
 - ``consensus_counts_cpu``: inliers per hypothesis from the residuals themselves (float64), one pass.
 
 Threads: torch's; one thread runs the loops' serial builds (``pipeline.kernels``).
@@ -25,13 +27,14 @@ from pipeline.kernels import Kernel
 
 
 @Kernel
-def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count):
-    """sc, hard, tight (N, N) and near_count (N,) of float32 source / target coordinates (N,) each, in place."""
+def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count, positive_count):
+    """sc, hard, tight (N, N), near_count and positive_count (N,) (sc's positive entries per row) of float32
+    source / target coordinates (N,) each, in place."""
     n = sx.shape[0]
     d32, half, radius = np.float32(d), np.float32(d / 2), np.float32(near_radius)
     scale, one, zero = np.float32(-1.0 / (d * d)), np.float32(1.0), np.float32(0.0)
     for i in prange(n):
-        count = 0
+        count, positive = 0, 0
         px, py, pz, qx, qy, qz = sx[i], sy[i], sz[i], tx[i], ty[i], tz[i]
         for j in range(n):  # branch-free over contiguous coordinates, so that it vectorises
             a, b, c = px - sx[j], py - sy[j], pz - sz[j]
@@ -40,9 +43,12 @@ def _fill(sx, sy, sz, tx, ty, tz, d, near_radius, sc, hard, tight, near_count):
             difference = abs(source_length - np.sqrt(a * a + b * b + c * c))
             hard[i, j] = difference < d32
             tight[i, j] = difference < half
-            sc[i, j] = max(one + scale * difference * difference, zero)
+            value = max(one + scale * difference * difference, zero)
+            sc[i, j] = value
+            positive += value > zero
             count += source_length < radius
         near_count[i] = count - (radius > zero)  # row i itself is within any positive radius
+        positive_count[i] = positive
 
 
 NEAR_ROWS = 64  # rows of _near_pairs per thread's share, which reuse one scratch row
@@ -104,6 +110,40 @@ def _second_order_sparse(hard, packed, rows, out):
             out[s, j] = np.float32(count)
 
 
+@Kernel
+def _positive_entries(matrix, bits, offsets, columns, values):
+    """columns, values[offsets[i] : offsets[i + 1]] = the positive entries of row i of matrix (N, N) float32 >= 0,
+    in column order; bits is matrix viewed as uint32 (zero exactly where the entry is +0.0)."""
+    n = matrix.shape[1]
+    zero = np.float32(0.0)
+    for i in prange(matrix.shape[0]):
+        k, end = offsets[i], offsets[i + 1]
+        for first in range(0, n, 8):
+            if k == end:
+                break
+            stop = min(first + 8, n)
+            if stop - first == 8:  # skip eight zeros at once (most of a sparse row)
+                word = bits[i, first] | bits[i, first + 1] | bits[i, first + 2] | bits[i, first + 3]
+                word |= bits[i, first + 4] | bits[i, first + 5] | bits[i, first + 6] | bits[i, first + 7]
+                if word == 0:
+                    continue
+            for j in range(first, stop):  # branch-free: a slot is kept only if its entry is positive
+                if k < end:
+                    columns[k] = j
+                    values[k] = matrix[i, j]
+                k += matrix[i, j] > zero
+
+
+@Kernel
+def _sparse_product(offsets, columns, values, x, y):
+    """y = M x for M given by its CSR rows, each row summed in float64 in column order; x, y (N,) float32."""
+    for i in prange(offsets.shape[0] - 1):
+        total = 0.0
+        for k in range(offsets[i], offsets[i + 1]):
+            total += np.float64(values[k]) * np.float64(x[columns[k]])
+        y[i] = np.float32(total)
+
+
 HYPOTHESIS_PART = 64  # hypotheses per vectorised pass of _consensus_counts (a constant trip count for LLVM)
 
 
@@ -154,6 +194,33 @@ def second_order_sparse_cpu(hard: torch.Tensor, hard_tight: torch.Tensor, rows: 
     return torch.from_numpy(out)
 
 
+class PositiveEntries:
+    """The positive entries of a non-negative (N, N) float32 CPU matrix, row by row (CSR), for products with a
+    vector that read only them: SC2-PCR's first-order SC, where most entries are zero.
+
+    ``counts`` (N,) are the positive entries of every row (the fused pass counts them). The entries are fresh
+    arrays, or views of ``buffers`` (valid until their next use). A product sums each row in float64 in column
+    order, so it is exact to the float32 rounding of its result and the same at any thread count.
+    """
+
+    def __init__(self, matrix: torch.Tensor, counts: torch.Tensor, buffers: PairBuffers | None = None) -> None:
+        dense = matrix.numpy()
+        self.offsets = np.zeros(len(dense) + 1, dtype=np.int64)
+        np.cumsum(counts.numpy(), out=self.offsets[1:])
+        total = int(self.offsets[-1])
+        if buffers is None:
+            self.columns, self.values = np.empty(total, dtype=np.int32), np.empty(total, dtype=np.float32)
+        else:
+            self.columns, self.values = buffers.entries(total)
+        _positive_entries(dense, dense.view(np.uint32), self.offsets, self.columns, self.values)
+
+    def __matmul__(self, x: torch.Tensor) -> torch.Tensor:
+        """M x, (N,) float32."""
+        y = np.empty(len(self.offsets) - 1, dtype=np.float32)
+        _sparse_product(self.offsets, self.columns, self.values, x.contiguous().numpy(), y)
+        return torch.from_numpy(y)
+
+
 def consensus_counts_cpu(
     T_target_source: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, threshold_m: float, weights: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,16 +239,25 @@ def consensus_counts_cpu(
 
 
 class PairBuffers:
-    """Reusable memory for ``compatibility_cpu``'s three (N, N) outputs (384 MB at N = 8000), grown as needed.
+    """Reusable memory for ``compatibility_cpu``'s three (N, N) outputs (384 MB at N = 8000) and for the
+    ``PositiveEntries`` of its SC, grown as needed.
 
     Fresh arrays of that size fault in their pages on every call, and with transparent huge pages (numpy asks
     for them) the kernel may compact memory first: measured at 2 threads, the fused pass into fresh arrays took
-    55-145 ms and up to 1.1 s on a first call, into reused ones 37 ms. What a call computed into the buffers is
-    valid until the next call with them.
+    55-145 ms and up to 1.1 s on a first call, into reused ones 37 ms (SC's positive entries at 5 % of 8000 x
+    8000: 54-139 ms into fresh arrays). What a call computed into the buffers is valid until the next call with
+    them.
     """
 
     def __init__(self) -> None:
         self._buffers = tuple(np.empty(0, dtype=t) for t in (np.float32, np.bool_, np.bool_))
+        self._entries = (np.empty(0, dtype=np.int32), np.empty(0, dtype=np.float32))
+
+    def entries(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(columns int32, values float32), (count,) each, over the buffers' memory."""
+        if self._entries[0].size < count:
+            self._entries = (np.empty(count, dtype=np.int32), np.empty(count, dtype=np.float32))
+        return self._entries[0][:count], self._entries[1][:count]
 
     def take(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(sc float32, hard bool, tight bool), (n, n) each, over the buffers' memory."""
@@ -204,10 +280,11 @@ def thread_buffers() -> PairBuffers:
 
 def compatibility_cpu(
     src32: torch.Tensor, tgt32: torch.Tensor, d: float, near_radius_m: float, buffers: PairBuffers | None = None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(sc (N, N) float32, hard (N, N) bool, hard_tight (N, N) bool, source_near (E, 2) int64) of centred
-    float32 CPU coordinates src32, tgt32 (N, 3); source_near lists (i, j), i != j, in row-major order. The (N, N)
-    outputs are fresh arrays, or views of ``buffers`` (valid until their next use).
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(sc (N, N) float32, hard (N, N) bool, hard_tight (N, N) bool, source_near (E, 2) int64, sc_positive (N,)
+    int64) of centred float32 CPU coordinates src32, tgt32 (N, 3); source_near lists (i, j), i != j, in row-major
+    order; sc_positive counts each row's positive SC entries. The (N, N) outputs are fresh arrays, or views of
+    ``buffers`` (valid until their next use).
     """
     sx, sy, sz = _axes(src32.numpy())
     tx, ty, tz = _axes(tgt32.numpy())
@@ -217,9 +294,16 @@ def compatibility_cpu(
     else:
         sc, hard, tight = buffers.take(n)
     near_count = np.zeros(n, dtype=np.int64)
-    _fill(sx, sy, sz, tx, ty, tz, float(d), float(near_radius_m), sc, hard, tight, near_count)
+    positive_count = np.zeros(n, dtype=np.int64)
+    _fill(sx, sy, sz, tx, ty, tz, float(d), float(near_radius_m), sc, hard, tight, near_count, positive_count)
     offsets = np.concatenate([[0], np.cumsum(near_count)[:-1]]).astype(np.int64)
     near = np.empty((int(near_count.sum()), 2), dtype=np.int64)
     if len(near):
         _near_pairs(sx, sy, sz, float(near_radius_m), near_count, offsets, near)
-    return torch.from_numpy(sc), torch.from_numpy(hard), torch.from_numpy(tight), torch.from_numpy(near)
+    return (
+        torch.from_numpy(sc),
+        torch.from_numpy(hard),
+        torch.from_numpy(tight),
+        torch.from_numpy(near),
+        torch.from_numpy(positive_count),
+    )

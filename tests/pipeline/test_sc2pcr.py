@@ -27,10 +27,11 @@ from pipeline.labeler.sc2pcr import (
     match_features,
     pick_seeds,
     sc2pcr,
+    sc_leading_eigenvector,
     second_order_compatibility,
     weighted_svd,
 )
-from pipeline.labeler.sc2pcr_cpu import HYPOTHESIS_PART
+from pipeline.labeler.sc2pcr_cpu import HYPOTHESIS_PART, PositiveEntries
 from pipeline.metrics import pose_errors
 from pipeline.pairs import pairs_of_archive, with_ground_truth
 from pipeline.registration import Features, Fpfh, RansacConfig, make_estimator
@@ -232,6 +233,58 @@ def test_leading_eigenvector_matches_eigh():
     _, vectors = np.linalg.eigh(sc.double().numpy())
     reference = np.abs(vectors[:, -1])  # Perron vector of a non-negative matrix, sign fixed
     np.testing.assert_allclose(leading_eigenvector(sc.double(), 200).numpy(), reference, atol=1e-6)
+
+
+def test_positive_entries_are_the_rows_nonzeros_and_products_their_sequential_sums():
+    """301 columns (the last block of eight is short), rows empty, full, positive only at either end: the CSR rows
+    are numpy's nonzeros, and a product is each row's float64 sum in column order, rounded once to float32 (bit
+    for bit), at one thread and at two."""
+    rng = np.random.default_rng(18)
+    n = 301
+    matrix = np.where(rng.random((n, n)) < 0.05, rng.random((n, n)), 0.0).astype(np.float32)
+    matrix[3] = 0.0
+    matrix[4] = rng.random(n) + 0.5
+    matrix[5, :] = 0.0
+    matrix[5, [0, n - 1]] = 0.25
+    x = rng.random(n).astype(np.float32)
+    rows, columns = np.nonzero(matrix)
+    terms = np.zeros((n, n))
+    terms[rows, columns] = matrix[rows, columns].astype(np.float64) * x[columns].astype(np.float64)
+    sequential = np.cumsum(terms, axis=1)[:, -1].astype(np.float32)  # zeros add nothing to a float64 sum
+    threads = torch.get_num_threads()
+    try:
+        for count in (1, 2):
+            torch.set_num_threads(count)
+            positive = PositiveEntries(torch.from_numpy(matrix), torch.from_numpy((matrix > 0).sum(axis=1)))
+            np.testing.assert_array_equal(positive.offsets, np.concatenate([[0], np.cumsum((matrix > 0).sum(axis=1))]))
+            np.testing.assert_array_equal(positive.columns, columns)
+            np.testing.assert_array_equal(positive.values, matrix[rows, columns])
+            np.testing.assert_array_equal((positive @ torch.from_numpy(x)).numpy(), sequential)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_sc_eigenvector_reads_the_positive_entries_where_most_correspondences_are_outliers():
+    """The fused pass counts SC's positive entries per row; mostly-outlier correspondences (a small positive share)
+    take the sparse power iteration, equal to the dense one to float32 rounding; inlier-rich ones, and the torch
+    blocks (no counts), the dense one itself."""
+    rng = np.random.default_rng(19)
+    for outlier_ratio in (0.95, 0.1):
+        p, q = _as_torch(*_planted(rng, 400, outlier_ratio, noise_m=0.05)[:2])
+        compat = compatibility(p, q, 0.6)
+        np.testing.assert_array_equal(compat.sc_positive.numpy(), (compat.sc > 0).sum(dim=1).numpy())
+        share = float(compat.sc_positive.sum()) / 400**2
+        dense = leading_eigenvector(compat.sc, 20)
+        if outlier_ratio > 0.5:
+            assert share < 0.15
+            np.testing.assert_allclose(sc_leading_eigenvector(compat, 20).numpy(), dense.numpy(), rtol=0, atol=1e-6)
+            assert not torch.equal(sc_leading_eigenvector(compat, 20), dense)  # the other summation was taken
+        else:
+            assert share > 0.15
+            assert torch.equal(sc_leading_eigenvector(compat, 20), dense)
+        blocks = compatibility(p, q, 0.6, fused=False)
+        assert blocks.sc_positive is None
+        assert torch.equal(sc_leading_eigenvector(blocks, 20), leading_eigenvector(blocks.sc, 20))
 
 
 @pytest.mark.parametrize("fused", [True, False], ids=["numba", "torch-blocks"])
