@@ -268,14 +268,20 @@ def common_neighbours(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def second_order_compatibility(
-    hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor, chunk: int = 1024, sparse: bool | None = None
+    hard: torch.Tensor,
+    hard_tight: torch.Tensor,
+    rows: torch.Tensor,
+    chunk: int = 1024,
+    sparse: bool | None = None,
+    reuse: bool = False,
 ) -> torch.Tensor:
     """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows]: (S, N) float32 common tight neighbours.
 
     hard, hard_tight (N, N) bool; only the S requested rows are computed. ``sparse`` (default: on the CPU, unless
     it has fast int8 products and at least a quarter of hard[rows] is set, as with mostly-inlier correspondences)
     counts bit-packed rows only where hard is set; otherwise the dense exact product, ``chunk`` rows at a time.
-    Both give the same counts.
+    Both give the same counts. ``reuse``: the bit-packed counts go into this thread's reusable memory
+    (``sc2pcr_cpu.PairBuffers``), valid until its next use.
     """
     if sparse is None:
         sparse = hard.device.type == "cpu"
@@ -283,7 +289,7 @@ def second_order_compatibility(
             sample = hard[rows[:_DENSITY_SAMPLE_ROWS]]
             sparse = int(torch.count_nonzero(sample)) < _SPARSE_BELOW * sample.numel()
     if sparse:
-        return second_order_sparse_cpu(hard, hard_tight, rows)
+        return second_order_sparse_cpu(hard, hard_tight, rows, thread_buffers() if reuse else None)
     out = torch.empty((len(rows), hard.shape[1]), dtype=torch.float32, device=hard.device)
     tight = hard_tight.contiguous()
     for first in range(0, len(rows), chunk):
@@ -346,7 +352,7 @@ def generate_hypotheses(
     # seeds: confident (leading eigenvector of SC) and spread out (NMS in the source)
     confidence = sc_leading_eigenvector(compat, config.power_iterations, reuse=True)
     seeds = pick_seeds(confidence, compat.source_near, max(1, int(n * config.seed_ratio)))
-    sc2 = second_order_compatibility(compat.hard, compat.hard_tight, seeds, config.chunk_rows)
+    sc2 = second_order_compatibility(compat.hard, compat.hard_tight, seeds, config.chunk_rows, reuse=True)
     # first stage: the k1 most SC2-compatible rows of each seed, the seed itself first
     k1 = min(config.k1, n)
     sc2[torch.arange(len(seeds), device=sc2.device), seeds] = float("inf")

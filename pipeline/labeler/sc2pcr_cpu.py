@@ -183,13 +183,17 @@ def _axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, y, z
 
 
-def second_order_sparse_cpu(hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows], (S, N) float32, of CPU bool (N, N) matrices."""
+def second_order_sparse_cpu(
+    hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor, buffers: PairBuffers | None = None
+) -> torch.Tensor:
+    """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows], (S, N) float32, of CPU bool (N, N) matrices: a
+    fresh array, or a view of ``buffers`` (valid until their next use)."""
     tight = hard_tight.numpy()
     bits = np.packbits(tight, axis=1, bitorder="little")  # (N, ceil(N / 8)) uint8, zero-padded
     words = np.zeros((len(tight), -(-bits.shape[1] // 8) * 8), dtype=np.uint8)
     words[:, : bits.shape[1]] = bits
-    out = np.empty((len(rows), hard.shape[1]), dtype=np.float32)
+    shape = (len(rows), hard.shape[1])
+    out = np.empty(shape, dtype=np.float32) if buffers is None else buffers.array("sc2", shape, np.float32)
     _second_order_sparse(hard.numpy(), words.view(np.uint64), rows.numpy(), out)
     return torch.from_numpy(out)
 
@@ -211,7 +215,8 @@ class PositiveEntries:
         if buffers is None:
             self.columns, self.values = np.empty(total, dtype=np.int32), np.empty(total, dtype=np.float32)
         else:
-            self.columns, self.values = buffers.entries(total)
+            self.columns = buffers.array("sc_columns", (total,), np.int32)
+            self.values = buffers.array("sc_values", (total,), np.float32)
         _positive_entries(dense, dense.view(np.uint32), self.offsets, self.columns, self.values)
 
     def __matmul__(self, x: torch.Tensor) -> torch.Tensor:
@@ -239,32 +244,27 @@ def consensus_counts_cpu(
 
 
 class PairBuffers:
-    """Reusable memory for ``compatibility_cpu``'s three (N, N) outputs (384 MB at N = 8000) and for the
-    ``PositiveEntries`` of its SC, grown as needed.
+    """Reusable memory for the large arrays of one pair's SC2-PCR on the CPU, by name, grown as needed:
+    ``compatibility_cpu``'s three (N, N) outputs (384 MB at N = 8000), the ``PositiveEntries`` of its SC and the
+    seeds' SC2 rows (51 MB at 1600 seeds).
 
     Fresh arrays of that size fault in their pages on every call, and with transparent huge pages (numpy asks
     for them) the kernel may compact memory first: measured at 2 threads, the fused pass into fresh arrays took
-    55-145 ms and up to 1.1 s on a first call, into reused ones 37 ms (SC's positive entries at 5 % of 8000 x
-    8000: 54-139 ms into fresh arrays). What a call computed into the buffers is valid until the next call with
-    them.
+    55-145 ms and up to 1.1 s on a first call, into reused ones 37 ms; SC's positive entries (5 % of 8000 x 8000)
+    54-139 ms into fresh arrays, 30-48 into reused ones; the SC2 rows 76-318 ms fresh, 63-99 reused. What a call
+    computed into the buffers is valid until the next call with them.
     """
 
     def __init__(self) -> None:
-        self._buffers = tuple(np.empty(0, dtype=t) for t in (np.float32, np.bool_, np.bool_))
-        self._entries = (np.empty(0, dtype=np.int32), np.empty(0, dtype=np.float32))
+        self._memory: dict[str, np.ndarray] = {}
 
-    def entries(self, count: int) -> tuple[np.ndarray, np.ndarray]:
-        """(columns int32, values float32), (count,) each, over the buffers' memory."""
-        if self._entries[0].size < count:
-            self._entries = (np.empty(count, dtype=np.int32), np.empty(count, dtype=np.float32))
-        return self._entries[0][:count], self._entries[1][:count]
-
-    def take(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(sc float32, hard bool, tight bool), (n, n) each, over the buffers' memory."""
-        if self._buffers[0].size < n * n:
-            self._buffers = tuple(np.empty(n * n, dtype=b.dtype) for b in self._buffers)
-        sc, hard, tight = (b[: n * n].reshape(n, n) for b in self._buffers)
-        return sc, hard, tight
+    def array(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """An array of ``shape`` and ``dtype`` over the memory kept under ``name``."""
+        size = int(np.prod(shape))
+        memory = self._memory.get(name)
+        if memory is None or memory.dtype != dtype or memory.size < size:
+            memory = self._memory[name] = np.empty(size, dtype=dtype)
+        return memory[:size].reshape(shape)
 
 
 _THREAD_BUFFERS = threading.local()
@@ -292,7 +292,8 @@ def compatibility_cpu(
     if buffers is None:
         sc, hard, tight = (np.empty((n, n), dtype=t) for t in (np.float32, np.bool_, np.bool_))
     else:
-        sc, hard, tight = buffers.take(n)
+        names = (("sc", np.float32), ("hard", np.bool_), ("hard_tight", np.bool_))
+        sc, hard, tight = (buffers.array(name, (n, n), dtype) for name, dtype in names)
     near_count = np.zeros(n, dtype=np.int64)
     positive_count = np.zeros(n, dtype=np.int64)
     _fill(sx, sy, sz, tx, ty, tz, float(d), float(near_radius_m), sc, hard, tight, near_count, positive_count)

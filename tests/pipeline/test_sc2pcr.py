@@ -184,14 +184,20 @@ def test_the_serial_and_threaded_kernels_give_the_same_result():
 
 
 def test_the_reused_buffers_give_the_fresh_arrays_results():
-    """Growing (300 -> 500 rows) and shrinking (500 -> 200) the thread's buffers: each call equals a fresh one."""
+    """Growing (300 -> 500 rows) and shrinking (500 -> 200) the thread's buffers: each call equals a fresh one, for
+    the compatibilities, SC's positive entries (mostly outliers: the sparse power iteration) and the SC2 rows."""
     rng = np.random.default_rng(17)
     for n in (300, 500, 200):
-        p, q = _as_torch(*_planted(rng, n, 0.5)[:2])
+        p, q = _as_torch(*_planted(rng, n, 0.9)[:2])
         fresh, reused = compatibility(p, q, 0.6, 0.5), compatibility(p, q, 0.6, 0.5, reuse=True)
-        for name in ("sc", "hard", "hard_tight", "source_near"):
+        for name in ("sc", "hard", "hard_tight", "source_near", "sc_positive"):
             assert torch.equal(getattr(fresh, name), getattr(reused, name)), name
-        assert reused.sc.shape == (n, n)
+        assert reused.sc.shape == (n, n) and int(reused.sc_positive.sum()) < 0.15 * n * n
+        assert torch.equal(sc_leading_eigenvector(fresh, 20), sc_leading_eigenvector(reused, 20, reuse=True))
+        rows = torch.arange(0, n, 3)
+        sc2 = second_order_compatibility(reused.hard, reused.hard_tight, rows, sparse=True, reuse=True)
+        assert sc2.shape == (len(rows), n)
+        assert torch.equal(second_order_compatibility(fresh.hard, fresh.hard_tight, rows, sparse=True), sc2)
 
 
 @pytest.mark.parametrize("sparse", [True, False], ids=["bit-packed", "int8"])
