@@ -9,10 +9,12 @@ after every threaded call.
 
 from __future__ import annotations
 
+import threading
 import types
 from collections.abc import Callable
 
 import numba
+import numpy as np
 import torch
 from numba import njit
 
@@ -43,3 +45,39 @@ class Kernel:
         numba.set_num_threads(threads)
         self._parallel(*args)
         torch.set_num_threads(torch_threads)
+
+
+class ScratchMemory:
+    """Reusable memory for the kernels' large arrays, by name, grown as needed: SC2-PCR's (N, N) compatibilities
+    (384 MB at N = 8000), SC's positive entries and the seeds' SC2 rows (``labeler.sc2pcr_cpu``), the kernel maps'
+    neighbour tables (52 MB at 240k voxels, ``sparse.kernel_map_cpu``).
+
+    Fresh arrays of that size fault in their pages on every call, and with transparent huge pages (numpy asks
+    for them) the kernel may compact memory first. Measured at 2 threads, fresh against reused: SC2-PCR's fused
+    pass 55-145 ms (up to 1.1 s on a first call) against 37; SC's positive entries (5 % of 8000 x 8000) 54-139
+    against 30-48; the SC2 rows 76-318 against 63-99; SATR's kernel map over a batch of 8 KITTI-size pairs spent
+    0.4 s of system time in page faults, none when reused. What a call computed into the memory is valid until
+    the next call that takes the same name.
+    """
+
+    def __init__(self) -> None:
+        self._memory: dict[str, np.ndarray] = {}
+
+    def array(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """An array of ``shape`` and ``dtype`` over the memory kept under ``name``."""
+        size = int(np.prod(shape))
+        memory = self._memory.get(name)
+        if memory is None or memory.dtype != dtype or memory.size < size:
+            memory = self._memory[name] = np.empty(size, dtype=dtype)
+        return memory[:size].reshape(shape)
+
+
+_THREAD_SCRATCH = threading.local()
+
+
+def thread_scratch() -> ScratchMemory:
+    """This thread's ``ScratchMemory`` (one per thread, so that concurrent callers never share it)."""
+    if not hasattr(_THREAD_SCRATCH, "memory"):
+        _THREAD_SCRATCH.memory = ScratchMemory()
+    memory: ScratchMemory = _THREAD_SCRATCH.memory
+    return memory

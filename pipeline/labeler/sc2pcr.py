@@ -33,13 +33,13 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.kernels import thread_scratch
 from pipeline.labeler.knn import feature_topk, mutual_mask
 from pipeline.labeler.sc2pcr_cpu import (
     PositiveEntries,
     compatibility_cpu,
     consensus_counts_cpu,
     second_order_sparse_cpu,
-    thread_buffers,
 )
 from pipeline.registration import Features, RansacConfig, RegistrationResult
 
@@ -158,7 +158,7 @@ def compatibility(
     Float32 on centred coordinates. ``fused`` (default: on the CPU) is one numba pass over the pairs
     (``sc2pcr_cpu``); otherwise torch in blocks of ``block_rows`` rows (default: about 2 M entries per
     block), each block's distances and length differences computed once for all four outputs. ``reuse``: the
-    fused pass writes the (N, N) outputs into this thread's reusable memory (``sc2pcr_cpu.PairBuffers``), valid
+    fused pass writes the (N, N) outputs into this thread's reusable memory (``pipeline.kernels.ScratchMemory``), valid
     until the next such call.
     """
     src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
@@ -167,7 +167,7 @@ def compatibility(
     if fused is None:
         fused = device.type == "cpu"
     if fused:
-        return Compatibility(*compatibility_cpu(src32, tgt32, d, near_radius_m, thread_buffers() if reuse else None))
+        return Compatibility(*compatibility_cpu(src32, tgt32, d, near_radius_m, thread_scratch() if reuse else None))
     src_t, tgt_t = src32.T.contiguous(), tgt32.T.contiguous()
     sc = torch.empty((n, n), dtype=torch.float32, device=device)
     hard = torch.empty((n, n), dtype=torch.bool, device=device)
@@ -209,12 +209,12 @@ def sc_leading_eigenvector(compat: Compatibility, iterations: int, reuse: bool =
     them and fewer than ``_SPARSE_SC_BELOW`` of the entries are positive (most correspondences outliers).
 
     The sparse product sums in float64, the dense one is MKL's float32: the two agree to float32 rounding.
-    ``reuse``: the positive entries go into this thread's reusable memory (``sc2pcr_cpu.PairBuffers``).
+    ``reuse``: the positive entries go into this thread's reusable memory (``pipeline.kernels.ScratchMemory``).
     """
     n, counts = len(compat.sc), compat.sc_positive
     if counts is None or int(counts.sum()) >= _SPARSE_SC_BELOW * n * n:
         return leading_eigenvector(compat.sc, iterations)
-    positive = PositiveEntries(compat.sc, counts, thread_buffers() if reuse else None)
+    positive = PositiveEntries(compat.sc, counts, thread_scratch() if reuse else None)
     return _power_iteration(lambda v: (positive @ v[0])[None], (1, n), compat.sc, iterations)[0]
 
 
@@ -281,7 +281,7 @@ def second_order_compatibility(
     it has fast int8 products and at least a quarter of hard[rows] is set, as with mostly-inlier correspondences)
     counts bit-packed rows only where hard is set; otherwise the dense exact product, ``chunk`` rows at a time.
     Both give the same counts. ``reuse``: the bit-packed counts go into this thread's reusable memory
-    (``sc2pcr_cpu.PairBuffers``), valid until its next use.
+    (``pipeline.kernels.ScratchMemory``), valid until its next use.
     """
     if sparse is None:
         sparse = hard.device.type == "cpu"
@@ -289,7 +289,7 @@ def second_order_compatibility(
             sample = hard[rows[:_DENSITY_SAMPLE_ROWS]]
             sparse = int(torch.count_nonzero(sample)) < _SPARSE_BELOW * sample.numel()
     if sparse:
-        return second_order_sparse_cpu(hard, hard_tight, rows, thread_buffers() if reuse else None)
+        return second_order_sparse_cpu(hard, hard_tight, rows, thread_scratch() if reuse else None)
     out = torch.empty((len(rows), hard.shape[1]), dtype=torch.float32, device=hard.device)
     tight = hard_tight.contiguous()
     for first in range(0, len(rows), chunk):

@@ -17,13 +17,11 @@ Threads: torch's; one thread runs the loops' serial builds (``pipeline.kernels``
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import torch
 from numba import njit, prange
 
-from pipeline.kernels import Kernel
+from pipeline.kernels import Kernel, ScratchMemory
 
 
 @Kernel
@@ -184,7 +182,7 @@ def _axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def second_order_sparse_cpu(
-    hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor, buffers: PairBuffers | None = None
+    hard: torch.Tensor, hard_tight: torch.Tensor, rows: torch.Tensor, buffers: ScratchMemory | None = None
 ) -> torch.Tensor:
     """SC2[rows] = (hard_tight[rows] @ hard_tight) * hard[rows], (S, N) float32, of CPU bool (N, N) matrices: a
     fresh array, or a view of ``buffers`` (valid until their next use)."""
@@ -207,7 +205,7 @@ class PositiveEntries:
     order, so it is exact to the float32 rounding of its result and the same at any thread count.
     """
 
-    def __init__(self, matrix: torch.Tensor, counts: torch.Tensor, buffers: PairBuffers | None = None) -> None:
+    def __init__(self, matrix: torch.Tensor, counts: torch.Tensor, buffers: ScratchMemory | None = None) -> None:
         dense = matrix.numpy()
         self.offsets = np.zeros(len(dense) + 1, dtype=np.int64)
         np.cumsum(counts.numpy(), out=self.offsets[1:])
@@ -243,43 +241,8 @@ def consensus_counts_cpu(
     return torch.from_numpy(counts[:num]), torch.from_numpy(weighted[:num])
 
 
-class PairBuffers:
-    """Reusable memory for the large arrays of one pair's SC2-PCR on the CPU, by name, grown as needed:
-    ``compatibility_cpu``'s three (N, N) outputs (384 MB at N = 8000), the ``PositiveEntries`` of its SC and the
-    seeds' SC2 rows (51 MB at 1600 seeds).
-
-    Fresh arrays of that size fault in their pages on every call, and with transparent huge pages (numpy asks
-    for them) the kernel may compact memory first: measured at 2 threads, the fused pass into fresh arrays took
-    55-145 ms and up to 1.1 s on a first call, into reused ones 37 ms; SC's positive entries (5 % of 8000 x 8000)
-    54-139 ms into fresh arrays, 30-48 into reused ones; the SC2 rows 76-318 ms fresh, 63-99 reused. What a call
-    computed into the buffers is valid until the next call with them.
-    """
-
-    def __init__(self) -> None:
-        self._memory: dict[str, np.ndarray] = {}
-
-    def array(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
-        """An array of ``shape`` and ``dtype`` over the memory kept under ``name``."""
-        size = int(np.prod(shape))
-        memory = self._memory.get(name)
-        if memory is None or memory.dtype != dtype or memory.size < size:
-            memory = self._memory[name] = np.empty(size, dtype=dtype)
-        return memory[:size].reshape(shape)
-
-
-_THREAD_BUFFERS = threading.local()
-
-
-def thread_buffers() -> PairBuffers:
-    """This thread's ``PairBuffers`` (one per thread, so that concurrent labelers never share them)."""
-    if not hasattr(_THREAD_BUFFERS, "buffers"):
-        _THREAD_BUFFERS.buffers = PairBuffers()
-    buffers: PairBuffers = _THREAD_BUFFERS.buffers
-    return buffers
-
-
 def compatibility_cpu(
-    src32: torch.Tensor, tgt32: torch.Tensor, d: float, near_radius_m: float, buffers: PairBuffers | None = None
+    src32: torch.Tensor, tgt32: torch.Tensor, d: float, near_radius_m: float, buffers: ScratchMemory | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(sc (N, N) float32, hard (N, N) bool, hard_tight (N, N) bool, source_near (E, 2) int64, sc_positive (N,)
     int64) of centred float32 CPU coordinates src32, tgt32 (N, 3); source_near lists (i, j), i != j, in row-major

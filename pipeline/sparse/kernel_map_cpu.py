@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from numba import prange
 
-from pipeline.kernels import Kernel
+from pipeline.kernels import Kernel, thread_scratch
 
 PARTS = 16  # runs of outputs walked independently, each from its own binary searches (any thread count)
 
@@ -34,7 +34,8 @@ def kernel_map_pairs(
     within each, none at the identity offset (implied). ``order_out`` (N_out,): the outputs by ascending key (for
     speed only); ``column_keys`` (k^2,): the key increments of the (dx, dy, lo) offsets, in offset order."""
     num_in, num_out = len(sorted_keys_in), len(base_keys_out)
-    table = np.empty((len(column_keys) * kernel_size, num_out), dtype=np.int64)  # (K, N_out), num_in: none
+    # (K, N_out), num_in where there is none; a temporary, in this thread's reused memory
+    table = thread_scratch().array("kernel_map_table", (len(column_keys) * kernel_size, num_out), np.int64)
     identity = -1 if identity_offset is None else identity_offset
     keys = (sorted_keys_in, order_in, base_keys_out, order_out, column_keys)
     _walk_columns(*(t.contiguous().numpy() for t in keys), kernel_size, identity, table)
