@@ -5,8 +5,9 @@ The stages, each a function of tensors on any device (the device of the inputs):
 1. ``compatibility``: C_ij = | ||p_i - p_j|| - ||q_i - q_j|| |, SC = clamp(1 - C^2 / d^2, 0), hard = C < d,
    hard_tight = C < d / 2 (dense N x N), and the source pairs within the NMS radius, all from one pass of
    distances (a fused numba kernel on the CPU, cache-sized torch row blocks elsewhere).
-2. ``pick_seeds``: the leading eigenvector of SC by power iteration, then non-maximum suppression among
-   those source pairs; the ``seed_ratio * N`` best are seeds.
+2. ``pick_seeds``: the leading eigenvector of SC by power iteration (over SC's positive entries alone on the CPU
+   where most are zero, ``sc_leading_eigenvector``), then non-maximum suppression among those source pairs; the
+   ``seed_ratio * N`` best are seeds.
 3. ``second_order_compatibility``: SC2 = (hard_tight[seeds] @ hard_tight) * hard[seeds], the seeds' rows only,
    exact: popcounts of bit-packed rows on the CPU (an int8 product with int32 counts, ``common_neighbours``,
    where hard is dense and the CPU has int8 dot-product instructions), a float32 product elsewhere.
@@ -158,8 +159,8 @@ def compatibility(
     Float32 on centred coordinates. ``fused`` (default: on the CPU) is one numba pass over the pairs
     (``sc2pcr_cpu``); otherwise torch in blocks of ``block_rows`` rows (default: about 2 M entries per
     block), each block's distances and length differences computed once for all four outputs. ``reuse``: the
-    fused pass writes the (N, N) outputs into this thread's reusable memory (``pipeline.kernels.ScratchMemory``), valid
-    until the next such call.
+    fused pass writes the (N, N) outputs into this thread's reusable memory (``pipeline.kernels.ScratchMemory``),
+    valid until the next such call.
     """
     src32 = (src - src.mean(dim=0)).float()  # centring keeps float32 distances exact to ~1e-5 m
     tgt32 = (tgt - tgt.mean(dim=0)).float()
