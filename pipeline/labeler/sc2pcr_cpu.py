@@ -125,7 +125,7 @@ def _positive_entries(matrix, bits, offsets, columns, values):
                 word |= bits[i, first + 4] | bits[i, first + 5] | bits[i, first + 6] | bits[i, first + 7]
                 if word == 0:
                     continue
-            for j in range(first, stop):  # branch-free: a slot is kept only if its entry is positive
+            for j in range(first, stop):  # every column fills the next slot, which only a positive entry keeps
                 if k < end:
                     columns[k] = j
                     values[k] = matrix[i, j]
@@ -190,8 +190,8 @@ def second_order_sparse_cpu(
     bits = np.packbits(tight, axis=1, bitorder="little")  # (N, ceil(N / 8)) uint8, zero-padded
     words = np.zeros((len(tight), -(-bits.shape[1] // 8) * 8), dtype=np.uint8)
     words[:, : bits.shape[1]] = bits
-    shape = (len(rows), hard.shape[1])
-    out = np.empty(shape, dtype=np.float32) if buffers is None else buffers.array("sc2", shape, np.float32)
+    memory = buffers if buffers is not None else ScratchMemory()  # a fresh one hands out fresh arrays
+    out = memory.array("sc2", (len(rows), hard.shape[1]), np.float32)
     _second_order_sparse(hard.numpy(), words.view(np.uint64), rows.numpy(), out)
     return torch.from_numpy(out)
 
@@ -210,11 +210,9 @@ class PositiveEntries:
         self.offsets = np.zeros(len(dense) + 1, dtype=np.int64)
         np.cumsum(counts.numpy(), out=self.offsets[1:])
         total = int(self.offsets[-1])
-        if buffers is None:
-            self.columns, self.values = np.empty(total, dtype=np.int32), np.empty(total, dtype=np.float32)
-        else:
-            self.columns = buffers.array("sc_columns", (total,), np.int32)
-            self.values = buffers.array("sc_values", (total,), np.float32)
+        memory = buffers if buffers is not None else ScratchMemory()  # a fresh one hands out fresh arrays
+        self.columns = memory.array("sc_columns", (total,), np.int32)
+        self.values = memory.array("sc_values", (total,), np.float32)
         _positive_entries(dense, dense.view(np.uint32), self.offsets, self.columns, self.values)
 
     def __matmul__(self, x: torch.Tensor) -> torch.Tensor:
@@ -252,11 +250,9 @@ def compatibility_cpu(
     sx, sy, sz = _axes(src32.numpy())
     tx, ty, tz = _axes(tgt32.numpy())
     n = len(src32)
-    if buffers is None:
-        sc, hard, tight = (np.empty((n, n), dtype=t) for t in (np.float32, np.bool_, np.bool_))
-    else:
-        names = (("sc", np.float32), ("hard", np.bool_), ("hard_tight", np.bool_))
-        sc, hard, tight = (buffers.array(name, (n, n), dtype) for name, dtype in names)
+    memory = buffers if buffers is not None else ScratchMemory()  # a fresh one hands out fresh arrays
+    names = (("sc", np.float32), ("hard", np.bool_), ("hard_tight", np.bool_))
+    sc, hard, tight = (memory.array(name, (n, n), dtype) for name, dtype in names)
     near_count = np.zeros(n, dtype=np.int64)
     positive_count = np.zeros(n, dtype=np.int64)
     _fill(sx, sy, sz, tx, ty, tz, float(d), float(near_radius_m), sc, hard, tight, near_count, positive_count)
