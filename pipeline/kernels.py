@@ -23,6 +23,11 @@ _MAX_THREADS = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore[attr-defined]
 
 
+def kernel_threads() -> int:
+    """The threads a ``Kernel`` call runs on now: torch's, up to numba's limit."""
+    return max(1, min(torch.get_num_threads(), _MAX_THREADS))
+
+
 class Kernel:
     """A loop compiled over OpenMP threads and serially; called serially when torch has one thread.
 
@@ -38,7 +43,7 @@ class Kernel:
 
     def __call__(self, *args: object) -> None:
         torch_threads = torch.get_num_threads()
-        threads = min(torch_threads, _MAX_THREADS)
+        threads = kernel_threads()
         if threads <= 1:
             self._serial(*args)
             return

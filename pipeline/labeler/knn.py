@@ -1,25 +1,32 @@
 """Feature-space nearest neighbours by chunked matmul + top-k (faster than tree search at d = 32 on the CPU).
 
-On the CPU the top k of each float32 similarity block is selected by ``knn_cpu``'s kernel (one read of the block,
+On the CPU the top k of each float32 similarity block is selected by ``knn_cpu``'s kernels (one read of the block,
 not ``torch.topk``'s several passes); elsewhere, and for other dtypes, by torch. ``feature_topk_both`` searches
-both directions between two clouds.
+both directions between two clouds, from one pass where they query most of both.
 """
 
 from __future__ import annotations
 
 import torch
 
-from pipeline.labeler.knn_cpu import RunningTop
+from pipeline.kernels import kernel_threads
+from pipeline.labeler.knn_cpu import RunningTop, RunningTopBoth
 
 # query rows per matmul, and keys per block on the CPU. Each 2048 x 512 float32 block (4 MB) is still in cache when
 # the selection reads what the matmul wrote. On an AMD EPYC with AVX2 (two threads), MKL's product over d = 32 ran
 # at 143-150 GFLOP/s on blocks of 1024-2048 rows against 113 on 256 x 4096, and a sampled E-step's search took
 # 1.1-1.9x less than with 256 x 4096 blocks. On an Intel Xeon with AVX-512 the product ran as fast at 512 keys as at
 # 1024 and the selection faster: a search of every voxel of a KITTI-size pair took 1.2x less (this kernel, runs
-# interleaved); 768 keys and more were slower. Off the CPU a chunk's similarities to every key are one
+# interleaved); 768 keys and more were slower. Back on the AMD EPYC, 512 keys against 1024: 0.50 against 0.53 s
+# for the top 5 of 28.7k queries among 28.9k keys. Off the CPU a chunk's similarities to every key are one
 # (2048, keys) matrix
 DEFAULT_CHUNK = 2048
 KEY_BLOCK = 512
+# both directions from one pass when their queries add up to this many passes. The one pass reads each block once
+# for both (about 1.35x less than two searches at 2 passes) but costs about the same whatever share of the rows and
+# keys it ranks: on 13k- and 28.7k-voxel clouds (AMD EPYC, AVX2, two threads) it was level with two searches at
+# 1.4 passes, 1.1-1.25x faster at 1.72 and 1.15-1.35x slower at 1.2
+SHARED_PASS_MIN = 1.5
 
 
 def feature_topk(
@@ -55,14 +62,38 @@ def feature_topk_both(
     chunk: int = DEFAULT_CHUNK,
 ) -> tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
     """``feature_topk(features_a[rows_a], features_b, k)`` and ``feature_topk(features_b[rows_b], features_a, k)``,
-    rows (R,) int64 (default every row).
+    rows (R,) int64 (default every row): the same values and indices.
 
-    One pass over features_a @ features_b.T merged by row for one direction and by column for the other was
-    dropped: on an Intel Xeon with AVX-512 its column selection took about 1.5 ns per entry, so the one pass took
-    1.3x as long as the two searches at two full directions (1.12 against 0.88 s over three KITTI-size pairs).
+    On the CPU, when the two directions' queries add up to ``SHARED_PASS_MIN`` passes over features_a @
+    features_b.T or more (len(rows_a) len(b) + len(rows_b) len(a) against len(a) len(b)), one pass gives both: each
+    block is selected by row for the queries of a and by column for those of b (``knn_cpu.RunningTopBoth``). Its
+    similarities are the separate searches' where the matmul's dot products are symmetric (MKL's are here; a test
+    checks). Otherwise, and for features that are not all finite, the two searches run one after the other.
     """
-    a_to_b = feature_topk(features_a if rows_a is None else features_a[rows_a], features_b, k, chunk)
-    return a_to_b, feature_topk(features_b if rows_b is None else features_b[rows_b], features_a, k, chunk)
+    m, n = len(features_a), len(features_b)
+    queries = (m if rows_a is None else len(rows_a)) * n + (n if rows_b is None else len(rows_b)) * m
+    on_cpu = features_a.device.type == "cpu" and features_a.dtype == features_b.dtype == torch.float32
+    if not (on_cpu and k <= min(m, n) and queries >= SHARED_PASS_MIN * m * n) or not (
+        bool(torch.isfinite(features_a).all()) and bool(torch.isfinite(features_b).all())
+    ):
+        a_to_b = feature_topk(features_a if rows_a is None else features_a[rows_a], features_b, k, chunk)
+        return a_to_b, feature_topk(features_b if rows_b is None else features_b[rows_b], features_a, k, chunk)
+    queries_a, queries_b = (None if rows is None else rows.numpy() for rows in (rows_a, rows_b))
+    both = RunningTopBoth(m, n, k, kernel_threads(), queries_a, queries_b)
+    width = min(KEY_BLOCK, n)
+    buffer = features_a.new_empty(min(chunk, m) * width)  # every block's similarities
+    for first_row in range(0, m, chunk):
+        rows = features_a[first_row : first_row + chunk]
+        for first in range(0, n, width):
+            part = features_b[first : first + width]
+            block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
+            both.merge(torch.mm(rows, part.T, out=block), first_row, first)
+    a_to_b, b_to_a = both.result()
+    if rows_a is not None:
+        a_to_b = (a_to_b[0][rows_a], a_to_b[1][rows_a])
+    if rows_b is not None:
+        b_to_a = (b_to_a[0][rows_b], b_to_a[1][rows_b])
+    return a_to_b, b_to_a
 
 
 def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int, buffer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

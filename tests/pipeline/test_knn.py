@@ -1,5 +1,5 @@
-"""Feature top-k: the CPU kernel against torch.topk / a stable sort and the torch path it replaces, in one block
-and in several, and both directions of feature_topk_both."""
+"""Feature top-k: the CPU kernels against torch.topk / a stable sort and the torch path they replace, in one block
+and in several, and both directions of feature_topk_both, from one pass and from two searches."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from pipeline.labeler import knn
 from pipeline.labeler.knn import feature_topk, feature_topk_both
-from pipeline.labeler.knn_cpu import GROUP, RunningTop
+from pipeline.labeler.knn_cpu import GROUP, RunningTop, RunningTopBoth
 
 
 def top_rows_cpu(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -98,23 +98,92 @@ def test_keys_in_several_blocks_give_the_top_k_over_all_of_them(block: int, monk
         np.testing.assert_array_equal(values.numpy(), expected_values)
 
 
-def test_both_directions_keep_the_first_of_tied_keys(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Small integer features (exact similarities, many ties, also across blocks of rows and of keys): both
-    directions, of every row and of given rows, against a stable sort in float64."""
-    monkeypatch.setattr(knn, "KEY_BLOCK", 100)
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("one_pass", [True, False])
+def test_both_directions_keep_the_first_of_tied_keys(
+    threads: int, one_pass: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Small integer features (exact similarities, many ties, also across blocks of rows and of keys and across
+    the threads' parts of the rows): both directions, of every row and of given rows, against a stable sort in
+    float64, from one pass and from two searches."""
+    monkeypatch.setattr(knn, "KEY_BLOCK", 100)  # 6 groups and 4 keys left
+    monkeypatch.setattr(knn, "SHARED_PASS_MIN", 0.0 if one_pass else 9.0)
     generator = torch.Generator().manual_seed(5)
     a = torch.randint(-3, 4, (500, 8), generator=generator).float()
     b = torch.randint(-3, 4, (450, 8), generator=generator).float()
     rows_a = torch.randperm(500, generator=generator)[:120]  # not ascending, as a caller may pass them
     rows_b = torch.sort(torch.randperm(450, generator=generator)[:300]).values
     similarity = (a.double() @ b.double().T).numpy()
-    for k in (1, 5):
-        for queries_a, queries_b in ((None, None), (rows_a, rows_b)):
-            a_to_b, b_to_a = feature_topk_both(a, b, k, queries_a, queries_b, chunk=64)
-            expected = (
-                stable_top(similarity if queries_a is None else similarity[queries_a.numpy()], k),
-                stable_top(similarity.T if queries_b is None else similarity.T[queries_b.numpy()], k),
-            )
-            for (values, indices), (expected_values, expected_indices) in zip((a_to_b, b_to_a), expected, strict=True):
-                np.testing.assert_array_equal(indices.numpy(), expected_indices)
-                np.testing.assert_array_equal(values.numpy(), expected_values)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for k in (1, 5):
+            for queries_a, queries_b in ((None, None), (rows_a, rows_b)):
+                a_to_b, b_to_a = feature_topk_both(a, b, k, queries_a, queries_b, chunk=64)
+                expected = (
+                    stable_top(similarity if queries_a is None else similarity[queries_a.numpy()], k),
+                    stable_top(similarity.T if queries_b is None else similarity.T[queries_b.numpy()], k),
+                )
+                for (values, indices), (expected_values, expected_indices) in zip(
+                    (a_to_b, b_to_a), expected, strict=True
+                ):
+                    np.testing.assert_array_equal(indices.numpy(), expected_indices)
+                    np.testing.assert_array_equal(values.numpy(), expected_values)
+    finally:
+        torch.set_num_threads(previous)
+
+
+@pytest.mark.parametrize("parts", [1, 2, 3, 7])
+def test_the_parts_lists_of_the_keys_merge_into_their_top_k(parts: int) -> None:
+    """RunningTopBoth over blocks of 40 rows and 50 keys: the keys' lists of each part of the rows, merged, are a
+    stable sort's top k, ties across parts included; keys that are not queried and rows that take nothing stay out
+    of the results asked for."""
+    generator = torch.Generator().manual_seed(parts)
+    similarity = torch.randint(-4, 5, (130, 170), generator=generator).float()
+    query_rows = np.sort(torch.randperm(130, generator=generator)[:90].numpy())
+    query_columns = np.sort(torch.randperm(170, generator=generator)[:150].numpy())
+    both = RunningTopBoth(130, 170, 5, parts, query_rows, query_columns)
+    for first_row in range(0, 130, 40):
+        for first_column in range(0, 170, 50):
+            block = similarity[first_row : first_row + 40, first_column : first_column + 50]
+            both.merge(block, first_row, first_column)
+    (row_values, row_indices), (column_values, column_indices) = both.result()
+    for values, indices, block in (
+        (row_values[query_rows], row_indices[query_rows], similarity.numpy()[query_rows]),
+        (column_values[query_columns], column_indices[query_columns], similarity.numpy().T[query_columns]),
+    ):
+        expected_values, expected_indices = stable_top(block, 5)
+        np.testing.assert_array_equal(indices.numpy(), expected_indices)
+        np.testing.assert_array_equal(values.numpy(), expected_values)
+
+
+def test_one_pass_equals_two_searches_on_unit_features(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Unit features as DCRM's: the neighbours and the similarities themselves (the matmul's dot products are
+    symmetric here) of two feature_topk calls, for query sets that take the one pass (every row, most rows) and
+    one that does not, in keys of several blocks, at one and two threads. A NaN feature takes the two searches."""
+    monkeypatch.setattr(knn, "KEY_BLOCK", 700)
+    generator = torch.Generator().manual_seed(2)
+    a = F.normalize(torch.randn(1500, 32, generator=generator), dim=1)
+    b = F.normalize(torch.randn(1800, 32, generator=generator), dim=1)
+    most_a = torch.sort(torch.randperm(1500, generator=generator)[:1300]).values
+    most_b = torch.randperm(1800, generator=generator)[:1500]  # not ascending, as a caller may pass them
+    few_b = torch.randperm(1800, generator=generator)[:100]
+    assert 1300 * 1800 + 1500 * 1500 >= knn.SHARED_PASS_MIN * 1500 * 1800 > 100 * 1800 + 100 * 1500
+    threads = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            for rows_a, rows_b in ((None, None), (most_a, most_b), (most_a[:100], few_b)):
+                (values_ab, indices_ab), (values_ba, indices_ba) = feature_topk_both(a, b, 5, rows_a, rows_b, chunk=256)
+                expected_ab = feature_topk(a if rows_a is None else a[rows_a], b, 5, chunk=256)
+                expected_ba = feature_topk(b if rows_b is None else b[rows_b], a, 5, chunk=256)
+                for got, expected in ((values_ab, expected_ab[0]), (indices_ab, expected_ab[1]),
+                                      (values_ba, expected_ba[0]), (indices_ba, expected_ba[1])):  # fmt: skip
+                    assert torch.equal(got, expected)
+    finally:
+        torch.set_num_threads(threads)
+    a[3, 0] = float("nan")
+    both = feature_topk_both(a, b, 5)
+    separate = (feature_topk(a, b, 5), feature_topk(b, a, 5))
+    for got, expected in zip(both, separate, strict=True):
+        assert torch.equal(got[1], expected[1])
