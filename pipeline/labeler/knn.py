@@ -27,6 +27,12 @@ KEY_BLOCK = 512
 # keys it ranks: on 13k- and 28.7k-voxel clouds (AMD EPYC, AVX2, two threads) it was level with two searches at
 # 1.4 passes, 1.1-1.25x faster at 1.72 and 1.15-1.35x slower at 1.2
 SHARED_PASS_MIN = 1.5
+# no block is narrower or shorter than this unless its cloud is: a last span of fewer keys or query rows joins the
+# one before. MKL takes other kernels for products with a side of 1-11 (AMD EPYC, AVX2: 1-3 and 5-11 rows, 1-11
+# keys), whose float32 sums differ in the last bit from those of larger blocks, so a pair's similarity would depend
+# on where the block boundaries fall, and the one pass (blocks of a's rows x b's keys) would not give the two
+# searches' values. From this side on every block gave the same values in either orientation at one and two threads
+MIN_SIDE = 32
 
 
 def feature_topk(
@@ -42,11 +48,11 @@ def feature_topk(
     if not len(queries):
         return queries.new_zeros((0, k)), torch.zeros((0, k), dtype=torch.int64, device=queries.device)
     on_cpu = queries.device.type == "cpu" and queries.dtype == keys.dtype == torch.float32
-    width = min(KEY_BLOCK, len(keys))
-    buffer = queries.new_empty(min(chunk, len(queries)) * width) if on_cpu else None  # every block's similarities
+    # every block's similarities
+    buffer = queries.new_empty(_widest(len(queries), chunk) * _widest(len(keys), KEY_BLOCK)) if on_cpu else None
     sims, idx = [], []
-    for first in range(0, len(queries), chunk):
-        rows = queries[first : first + chunk]
+    for first, stop in spans(len(queries), chunk):
+        rows = queries[first:stop]
         values, indices = _top(rows @ keys.T, k) if buffer is None else _top_cpu(rows, keys, k, buffer)  # (chunk, k)
         sims.append(values)
         idx.append(indices)
@@ -73,19 +79,18 @@ def feature_topk_both(
     m, n = len(features_a), len(features_b)
     queries = (m if rows_a is None else len(rows_a)) * n + (n if rows_b is None else len(rows_b)) * m
     on_cpu = features_a.device.type == "cpu" and features_a.dtype == features_b.dtype == torch.float32
-    if not (on_cpu and k <= min(m, n) and queries >= SHARED_PASS_MIN * m * n) or not (
+    if not (on_cpu and max(k, MIN_SIDE) <= min(m, n) and queries >= SHARED_PASS_MIN * m * n) or not (
         bool(torch.isfinite(features_a).all()) and bool(torch.isfinite(features_b).all())
     ):
         a_to_b = feature_topk(features_a if rows_a is None else features_a[rows_a], features_b, k, chunk)
         return a_to_b, feature_topk(features_b if rows_b is None else features_b[rows_b], features_a, k, chunk)
     queries_a, queries_b = (None if rows is None else rows.numpy() for rows in (rows_a, rows_b))
     both = RunningTopBoth(m, n, k, kernel_threads(), queries_a, queries_b)
-    width = min(KEY_BLOCK, n)
-    buffer = features_a.new_empty(min(chunk, m) * width)  # every block's similarities
-    for first_row in range(0, m, chunk):
-        rows = features_a[first_row : first_row + chunk]
-        for first in range(0, n, width):
-            part = features_b[first : first + width]
+    buffer = features_a.new_empty(_widest(m, chunk) * _widest(n, KEY_BLOCK))  # every block's similarities
+    for first_row, stop_row in spans(m, chunk):
+        rows = features_a[first_row:stop_row]
+        for first, stop in spans(n, KEY_BLOCK):
+            part = features_b[first:stop]
             block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
             both.merge(torch.mm(rows, part.T, out=block), first_row, first)
     a_to_b, b_to_a = both.result()
@@ -96,13 +101,28 @@ def feature_topk_both(
     return a_to_b, b_to_a
 
 
+def spans(total: int, size: int) -> list[tuple[int, int]]:
+    """(start, stop) of consecutive spans of ``size`` over 0 .. total, the last one longer by a remainder shorter
+    than ``MIN_SIDE``."""
+    if total == 0:
+        return []
+    starts = list(range(0, total, size))
+    if len(starts) > 1 and total - starts[-1] < MIN_SIDE:
+        starts.pop()
+    return list(zip(starts, [*starts[1:], total], strict=True))
+
+
+def _widest(total: int, size: int) -> int:
+    """The longest of ``spans(total, size)``."""
+    return max(stop - start for start, stop in spans(total, size))
+
+
 def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int, buffer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The top k of rows @ keys.T (float32, CPU), ``KEY_BLOCK`` keys at a time, each block written into ``buffer``
-    (at least len(rows) x KEY_BLOCK entries)."""
-    width = min(KEY_BLOCK, len(keys))
+    """The top k of rows @ keys.T (float32, CPU), ``KEY_BLOCK`` keys at a time (``spans``), each block written into
+    ``buffer`` (at least len(rows) x the widest span entries)."""
     top = RunningTop(len(rows), k)
-    for first in range(0, len(keys), width):
-        part = keys[first : first + width]
+    for first, stop in spans(len(keys), KEY_BLOCK):
+        part = keys[first:stop]
         block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
         top.merge(torch.mm(rows, part.T, out=block), first)
     return top.result()

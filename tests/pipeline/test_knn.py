@@ -187,3 +187,31 @@ def test_one_pass_equals_two_searches_on_unit_features(monkeypatch: pytest.Monke
     separate = (feature_topk(a, b, 5), feature_topk(b, a, 5))
     for got, expected in zip(both, separate, strict=True):
         assert torch.equal(got[1], expected[1])
+
+
+def test_spans_leave_no_short_last_block() -> None:
+    assert knn.spans(1000, 300) == [(0, 300), (300, 600), (600, 900), (900, 1000)]  # 100 left: a block of their own
+    assert knn.spans(905, 300) == [(0, 300), (300, 600), (600, 905)]  # 5 left join the last block
+    assert knn.spans(20, 300) == [(0, 20)] and knn.spans(0, 300) == []
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_similarity_does_not_depend_on_where_the_blocks_end(threads: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Clouds whose last chunk of rows and last block of keys would be 1-11 long (where MKL sums in another
+    order): the one pass still gives two searches' values and indices, and a query's similarities do not depend
+    on which chunk it falls in (down to chunks of MIN_SIDE rows)."""
+    monkeypatch.setattr(knn, "KEY_BLOCK", 700)
+    generator = torch.Generator().manual_seed(7)
+    a = F.normalize(torch.randn(2 * 256 + 5, 32, generator=generator), dim=1)
+    b = F.normalize(torch.randn(2 * 700 + 3, 32, generator=generator), dim=1)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        both = feature_topk_both(a, b, 5, chunk=256)
+        separate = (feature_topk(a, b, 5, chunk=256), feature_topk(b, a, 5, chunk=256))
+        for got, expected in zip(both, separate, strict=True):
+            assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1])
+        alone = feature_topk(a[-40:], b, 5, chunk=256)  # the last 40 queries in a chunk of their own
+        assert torch.equal(alone[0], separate[0][0][-40:])
+    finally:
+        torch.set_num_threads(previous)
