@@ -73,8 +73,9 @@ def feature_topk_both(
     On the CPU, when the two directions' queries add up to ``SHARED_PASS_MIN`` passes over features_a @
     features_b.T or more (len(rows_a) len(b) + len(rows_b) len(a) against len(a) len(b)), one pass gives both: each
     block is selected by row for the queries of a and by column for those of b (``knn_cpu.RunningTopBoth``). Its
-    similarities are the separate searches' where the matmul's dot products are symmetric (MKL's are here; a test
-    checks). Otherwise, and for features that are not all finite, the two searches run one after the other.
+    similarities are the separate searches' where the matmul's dot products are the same in either orientation
+    (MKL's are, on blocks of ``MIN_SIDE`` and more each way; tests check). Otherwise, for clouds smaller than that and
+    for features that are not all finite, the two searches run one after the other.
     """
     m, n = len(features_a), len(features_b)
     queries = (m if rows_a is None else len(rows_a)) * n + (n if rows_b is None else len(rows_b)) * m
