@@ -399,6 +399,8 @@ def run_dcrm(
     """DCRM in both directions on the given features (teacher or refined, L2-normalised), cues precomputed.
 
     ``query_rows`` (source rows, target rows) limits the queries of the two directions (SATR's sampled E-steps).
+    The two directions' top-K searches are one ``feature_topk_both``: one pass over the similarities when the
+    queries cover most of both clouds (the final pass over every voxel of large clouds).
     """
     rows_src, rows_tgt = query_rows if query_rows is not None else (None, None)
     k = config.k_candidates

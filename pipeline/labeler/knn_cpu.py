@@ -30,7 +30,7 @@ from numba import njit, prange
 from pipeline.kernels import Kernel
 
 GROUP = 16  # keys per group maximum: one AVX-512 register of float32 (``_group_max`` is written for 16)
-# fast-math flags that let LLVM vectorise the maxima but keep infinities (the empty list's threshold)
+# fast-math flags for the kernels' comparisons that keep infinities (the empty list's threshold, a skipped row's)
 _FAST = {"nsz", "reassoc", "arcp", "contract"}
 
 
@@ -47,6 +47,19 @@ def _insert(best, where, filled, x, index):
     best[p] = x
     where[p] = index
     return min(filled + 1, k)
+
+
+@njit(inline="always")
+def _scan_row(row, start, stop, first_column, best, where, filled, threshold):
+    """Insert the keys start .. stop - 1 of row (block columns; keys first_column + c) that beat the row's k-th value
+    ``threshold`` into its list best, where (k,) with ``filled`` places taken; returns the places taken and the k-th
+    value after it."""
+    k = best.shape[0]
+    for c in range(start, stop):
+        if filled < k or row[c] > threshold:
+            filled = _insert(best, where, filled, row[c], c + first_column)
+            threshold = best[k - 1]
+    return filled, threshold
 
 
 @njit(inline="always")
@@ -91,11 +104,8 @@ def _merge_top_rows(block, first_column, values, indices):
         for g in range(groups + 1):  # the last group is the W % GROUP keys left, always scanned
             if g < groups and filled == k and _group_max(row, g * GROUP) <= threshold:
                 continue
-            for c in range(g * GROUP, min((g + 1) * GROUP, width)):
-                x = row[c]
-                if filled < k or x > threshold:
-                    filled = _insert(best, where, filled, x, c + first_column)
-                    threshold = best[k - 1]
+            stop = min((g + 1) * GROUP, width)
+            filled, threshold = _scan_row(row, g * GROUP, stop, first_column, best, where, filled, threshold)
 
 
 @partial(Kernel, fastmath=_FAST)
@@ -125,11 +135,7 @@ def _merge_top_both(block, first_row, first_column, values, indices, thresholds,
                     by_row = filled < k or (ranked and _group_max(row, start) > threshold)
                     by_column = _group_lead(row, column_threshold, start) > 0
                 if by_row:
-                    for c in range(start, stop):
-                        x = row[c]
-                        if filled < k or x > threshold:
-                            filled = _insert(best, where, filled, x, c + first_column)
-                            threshold = best[k - 1]
+                    filled, threshold = _scan_row(row, start, stop, first_column, best, where, filled, threshold)
                 if by_column:
                     for c in range(start, stop):
                         if row[c] > column_threshold[c]:  # the last place (-inf while not full) is dropped

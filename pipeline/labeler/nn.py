@@ -39,7 +39,7 @@ class NearestNeighbourLabeler:
         reason = pair.too_small()
         if reason:
             return PairLabels.failed(reason)
-        if self.config.mutual:  # both directions
+        if self.config.mutual:  # both directions, from one pass over the similarities
             (sim, nn), (_, nn_back) = feature_topk_both(src.features, tgt.features, 1)
         else:
             sim, nn = feature_topk(src.features, tgt.features, 1)
