@@ -36,7 +36,7 @@ from pipeline.labeler.dcrm import geometric_saliency
 from pipeline.labeler.inputs import VoxelCues
 from pipeline.segmentation.base import Segmenter
 from pipeline.sparse import voxelize
-from pipeline.sparse.keys import check_key_range, pack_keys
+from pipeline.sparse.voxelize import is_voxelisation
 from schemas.scan import Scan
 
 log = logging.getLogger(__name__)
@@ -156,7 +156,7 @@ class ScanCache:
 
         ``voxel_to_point`` (M,) int64: that voxelisation's map, when the caller has it (the labeler's runner
         voxelises every scan for the teacher). An entry's map is then compared with it, not checked against the
-        points (``is_voxelisation``, about 18 ms at KITTI size), and a miss computes at it.
+        points (``is_voxelisation``, about 2 ms at KITTI size), and a miss computes at it.
         """
         if not scan.content_hash:
             raise ValueError(f"{scan.scan_id}: a scan without a content hash cannot be cached")
@@ -288,33 +288,6 @@ class ScanCache:
         }
         _write_atomic(objstore.join(self.key_dir, KEY_FILE), json.dumps(key, indent=1).encode())
         self._key_written = True
-
-
-def is_voxelisation(points: np.ndarray, voxel_size: float, voxel_to_point: np.ndarray) -> bool:
-    """Whether ``voxel_to_point`` (M,) is ``voxelize(points, voxel_size).voxel_to_point``, without a sort of all N.
-
-    voxelize orders voxels by key and represents each by its lowest point index, so the map is that one iff the
-    representatives' keys rise strictly, every point's key is among them, and no point of a voxel precedes its
-    representative: O(N log M), a fraction of the voxelisation's unique over N keys.
-    """
-    num_points = len(points)
-    if len(voxel_to_point) == 0 or voxel_to_point.min() < 0 or voxel_to_point.max() >= num_points:
-        return num_points == 0 and len(voxel_to_point) == 0
-    grid = torch.floor(torch.from_numpy(points).double() / voxel_size).long()
-    batch = torch.zeros(num_points, dtype=torch.int64)
-    try:
-        check_key_range(batch, grid)
-    except ValueError:
-        return False
-    keys = pack_keys(batch, grid)  # (N,)
-    representatives = torch.from_numpy(voxel_to_point)
-    voxel_keys = keys[representatives]  # (M,)
-    if len(voxel_keys) > 1 and not bool((voxel_keys[1:] > voxel_keys[:-1]).all()):
-        return False
-    slots = torch.searchsorted(voxel_keys, keys).clamp_max(len(voxel_keys) - 1)
-    if not bool((voxel_keys[slots] == keys).all()):
-        return False
-    return bool((representatives[slots] <= torch.arange(num_points)).all())
 
 
 def _digest(arrays: dict[str, np.ndarray]) -> str:

@@ -7,8 +7,9 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from numba import njit
 
-from pipeline.sparse.keys import check_key_range, pack_keys
+from pipeline.sparse.keys import AXIS_BITS, COORD_BIAS, COORD_LIMIT, check_key_range, pack_keys
 
 
 class Voxelization(NamedTuple):
@@ -74,3 +75,65 @@ def voxelize_batch(
         [torch.full((len(t),), b, dtype=torch.int64, device=t.device) for b, t in enumerate(tensors)]
     )
     return voxelize(torch.cat(tensors), voxel_size, batch_index)
+
+
+def is_voxelisation(points: np.ndarray, voxel_size: float, voxel_to_point: np.ndarray) -> bool:
+    """Whether ``voxel_to_point`` (M,) is ``voxelize(points, voxel_size).voxel_to_point`` for points (N, 3), without
+    voxelising again.
+
+    voxelize orders voxels by key and represents each by its lowest point index, so the map is that one iff the
+    representatives' keys rise strictly, every point's key is among them, and no point of a voxel precedes its
+    representative. One pass over the points looks each key up in a hash table of the M voxel keys (numba): 1.8
+    against 6.1-6.7 ms for the same checks in torch (searchsorted into the voxel keys) on the 123k-point KITTI scan.
+    """
+    num_points = len(points)
+    if len(voxel_to_point) == 0 or voxel_to_point.min() < 0 or voxel_to_point.max() >= num_points:
+        return num_points == 0 and len(voxel_to_point) == 0
+    representatives = np.ascontiguousarray(voxel_to_point, dtype=np.int64)
+    return bool(_is_voxelisation(np.asarray(points), float(voxel_size), representatives))
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing's multiplier
+
+
+@njit(cache=True)
+def _voxel_key(point, voxel_size):
+    """voxelize's key of one point in batch 0 (float64 floor of point / voxel_size); -1 outside the key range."""
+    key = np.int64(0)
+    for axis in range(3):
+        grid = np.floor(np.float64(point[axis]) / voxel_size)
+        if not (grid >= -COORD_LIMIT and grid < COORD_LIMIT):  # NaN fails too
+            return -1
+        key = (key << AXIS_BITS) | (np.int64(grid) + COORD_BIAS)
+    return key
+
+
+@njit(cache=True)
+def _is_voxelisation(points, voxel_size, representatives):
+    num_voxels = len(representatives)
+    voxel_keys = np.empty(num_voxels, dtype=np.int64)
+    for v in range(num_voxels):
+        voxel_keys[v] = _voxel_key(points[representatives[v]], voxel_size)
+        if voxel_keys[v] < 0 or (v > 0 and voxel_keys[v] <= voxel_keys[v - 1]):
+            return False
+    # the voxels' keys in an open-addressing table at most half full, probed linearly
+    bits = 1
+    while (1 << bits) < 2 * num_voxels:
+        bits += 1
+    mask, shift = (1 << bits) - 1, np.uint64(64 - bits)
+    table = np.full(1 << bits, -1, dtype=np.int64)
+    for v in range(num_voxels):
+        slot = np.int64((np.uint64(voxel_keys[v]) * _GOLDEN) >> shift)
+        while table[slot] >= 0:
+            slot = (slot + 1) & mask
+        table[slot] = v
+    for n in range(len(points)):
+        key = _voxel_key(points[n], voxel_size)
+        if key < 0:
+            return False
+        slot = np.int64((np.uint64(key) * _GOLDEN) >> shift)
+        while table[slot] >= 0 and voxel_keys[table[slot]] != key:
+            slot = (slot + 1) & mask
+        if table[slot] < 0 or representatives[table[slot]] > n:
+            return False
+    return True

@@ -26,7 +26,6 @@ from pipeline.scan_cache import (
     cache_stats,
     check_writable,
     embeddings_at,
-    is_voxelisation,
     segmenter_hash,
 )
 from pipeline.segmentation.base import make_segmenter
@@ -162,20 +161,6 @@ def test_a_bad_entry_is_recomputed_replaced_and_counted(tmp_path, oracle, scan, 
     hit = after.cues(scan, voxel_to_point)
     assert after.counters.hits == 1  # the replacement is a valid entry
     np.testing.assert_array_equal(hit.saliency, expected.saliency)
-
-
-def test_is_voxelisation_accepts_exactly_the_voxelisers_map(scan) -> None:
-    voxel_to_point = voxelize(scan.points, VOXEL).voxel_to_point.numpy()
-    assert is_voxelisation(scan.points, VOXEL, voxel_to_point)
-    assert not is_voxelisation(scan.points, 0.5, voxel_to_point)
-    assert not is_voxelisation(scan.points, VOXEL, voxel_to_point[::-1].copy())  # out of key order
-    assert not is_voxelisation(scan.points, VOXEL, np.delete(voxel_to_point, 7))  # a voxel left out
-    point_to_voxel = voxelize(scan.points, VOXEL).point_to_voxel.numpy()
-    crowded = np.flatnonzero(np.bincount(point_to_voxel) > 1)[0]
-    later = np.flatnonzero(point_to_voxel == crowded)[1]
-    not_lowest = voxel_to_point.copy()
-    not_lowest[crowded] = later  # another point of the same voxel
-    assert not is_voxelisation(scan.points, VOXEL, not_lowest)
 
 
 def test_an_entry_of_another_voxel_size_or_segmenter_is_another_key(tmp_path, oracle, scan) -> None:

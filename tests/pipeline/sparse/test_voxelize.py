@@ -8,6 +8,7 @@ import torch
 
 from pipeline.sparse import CoordinateManager, SparseTensor, voxelize, voxelize_batch
 from pipeline.sparse.keys import COORD_LIMIT, offset_keys, pack_keys, unpack_keys
+from pipeline.sparse.voxelize import is_voxelisation
 
 
 def random_points(seed: int, num_points: int = 2000, scale: float = 5.0) -> np.ndarray:
@@ -90,3 +91,46 @@ def test_manager_keeps_the_given_row_order_and_rejects_duplicates() -> None:
         CoordinateManager(coords.double())
     with pytest.raises(ValueError, match="features must have shape"):
         SparseTensor.from_coords(coords, torch.ones(len(coords) + 1, 1))
+
+
+def test_is_voxelisation_accepts_exactly_the_voxelisers_map(shared_data) -> None:
+    raw = np.fromfile(shared_data / "semantickitti_scan" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    points = raw[:, :3]  # a strided view, as archives hand out
+    voxels = voxelize(points, 0.3)
+    voxel_to_point, point_to_voxel = voxels.voxel_to_point.numpy(), voxels.point_to_voxel.numpy()
+    assert is_voxelisation(points, 0.3, voxel_to_point)
+    assert is_voxelisation(points.astype(np.float64), 0.3, voxel_to_point)
+    assert not is_voxelisation(points, 0.5, voxel_to_point)
+    assert not is_voxelisation(points, 0.3, voxel_to_point[::-1].copy())  # out of key order
+    assert not is_voxelisation(points, 0.3, np.delete(voxel_to_point, 7))  # a voxel left out
+    extra = np.concatenate([points, np.float32([[500.0, 0.0, 0.0]])])  # a point in a voxel the map lacks
+    assert not is_voxelisation(extra, 0.3, voxel_to_point)
+    crowded = np.flatnonzero(np.bincount(point_to_voxel) > 1)[0]
+    not_lowest = voxel_to_point.copy()
+    not_lowest[crowded] = np.flatnonzero(point_to_voxel == crowded)[1]  # another point of the same voxel
+    assert not is_voxelisation(points, 0.3, not_lowest)
+    moved = points.copy()
+    moved[5] += 1.0  # a point into another voxel
+    assert not is_voxelisation(moved, 0.3, voxel_to_point)
+    for bad in (np.nan, 1e9):  # what voxelize cannot key
+        broken = points.copy()
+        broken[9, 1] = bad
+        assert not is_voxelisation(broken, 0.3, voxel_to_point)
+    assert not is_voxelisation(points, 0.3, np.zeros(0, dtype=np.int64))
+    assert is_voxelisation(points[:0], 0.3, np.zeros(0, dtype=np.int64))
+
+
+@pytest.mark.parametrize("voxel_size", [0.05, 0.1, 0.25, 0.3, 0.7])
+def test_is_voxelisation_floors_as_voxelize_on_voxel_boundaries(voxel_size: float) -> None:
+    # points on multiples of the voxel size in float32 and one step either side, where a floor computed another
+    # way (a reciprocal, float32) would put some in the neighbouring voxel
+    rng = np.random.default_rng(int(voxel_size * 100))
+    on_grid = (rng.integers(-400, 400, size=(6000, 3)) * np.float32(voxel_size)).astype(np.float32)
+    on_grid[::3] = np.nextafter(on_grid[::3], np.float32(np.inf))
+    on_grid[1::3] = np.nextafter(on_grid[1::3], np.float32(-np.inf))
+    points = np.concatenate([on_grid, random_points(1, 3000, scale=20.0)])
+    voxel_to_point = voxelize(points, voxel_size).voxel_to_point.numpy()
+    assert is_voxelisation(points, voxel_size, voxel_to_point)
+    for delta in (-1, 1):  # the neighbouring voxels' maps are not this one
+        shifted = voxelize(points + np.float32(delta * voxel_size / 2), voxel_size).voxel_to_point.numpy()
+        assert not is_voxelisation(points, voxel_size, shifted)
