@@ -7,6 +7,8 @@ both directions between two clouds, from one pass where they query most of both.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import torch
 
 from pipeline.kernels import kernel_threads
@@ -89,11 +91,8 @@ def feature_topk_both(
     both = RunningTopBoth(m, n, k, kernel_threads(), queries_a, queries_b)
     buffer = features_a.new_empty(_widest(m, chunk) * _widest(n, KEY_BLOCK))  # every block's similarities
     for first_row, stop_row in spans(m, chunk):
-        rows = features_a[first_row:stop_row]
-        for first, stop in spans(n, KEY_BLOCK):
-            part = features_b[first:stop]
-            block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
-            both.merge(torch.mm(rows, part.T, out=block), first_row, first)
+        for block, first in _key_blocks(features_a[first_row:stop_row], features_b, buffer):
+            both.merge(block, first_row, first)
     a_to_b, b_to_a = both.result()
     if rows_a is not None:
         a_to_b = (a_to_b[0][rows_a], a_to_b[1][rows_a])
@@ -122,11 +121,18 @@ def _top_cpu(rows: torch.Tensor, keys: torch.Tensor, k: int, buffer: torch.Tenso
     """The top k of rows @ keys.T (float32, CPU), ``KEY_BLOCK`` keys at a time (``spans``), each block written into
     ``buffer`` (at least len(rows) x the widest span entries)."""
     top = RunningTop(len(rows), k)
+    for block, first in _key_blocks(rows, keys, buffer):
+        top.merge(block, first)
+    return top.result()
+
+
+def _key_blocks(rows: torch.Tensor, keys: torch.Tensor, buffer: torch.Tensor) -> Iterator[tuple[torch.Tensor, int]]:
+    """(rows @ keys[first:stop].T, first) for each of ``spans(len(keys), KEY_BLOCK)``, every block written into
+    ``buffer`` (at least len(rows) x the widest span entries)."""
     for first, stop in spans(len(keys), KEY_BLOCK):
         part = keys[first:stop]
         block = buffer[: len(rows) * len(part)].view(len(rows), len(part))  # contiguous for the last, narrower one
-        top.merge(torch.mm(rows, part.T, out=block), first)
-    return top.result()
+        yield torch.mm(rows, part.T, out=block), first
 
 
 def _top(block: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
