@@ -17,6 +17,11 @@ from schemas.scan import ScanPair, SequenceIndex
 T = TypeVar("T")
 PAIR_CSV_REQUIRED = ("sequence", "source", "target")
 PAIR_CSV_COLUMNS = (*PAIR_CSV_REQUIRED, "distance_m", "overlap", "T_target_source")
+EYOC_START_STRIDE = 11  # EYOC's training protocol: a pair starts every 11th frame (KITTI, folders)
+
+
+class PairSelectionError(ValueError):
+    """A pair selection that names what is not in the archive, or that yields no pairs; says what was searched."""
 
 
 def with_ground_truth(index: SequenceIndex, source: int, target: int) -> ScanPair:
@@ -76,7 +81,7 @@ def training_pairs(
     index: SequenceIndex,
     i_max: int,
     rng: np.random.Generator,
-    start_every: int = 11,
+    start_every: int = EYOC_START_STRIDE,
     max_distance_m: float | None = None,
 ) -> list[ScanPair]:
     """Training pairs: a start frame every ``start_every`` frames, target = start + I with I ~ U{1..i_max}.
@@ -122,14 +127,16 @@ def write_pairs_csv(path: str | Path, pairs: Iterable[ScanPair]) -> None:
 def read_pairs_csv(path: str | Path) -> list[ScanPair]:
     """Read a pair list: columns ``sequence,source,target`` (frame numbers), optional pose columns as written.
 
-    Raises ValueError naming the file, line and column of a bad entry.
+    Raises PairSelectionError naming the file, line and column of a bad entry.
     """
     path = Path(path)
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8") as f:
         reader = csv.DictReader(f)
         missing = [c for c in PAIR_CSV_REQUIRED if c not in (reader.fieldnames or [])]
         if missing:
-            raise ValueError(f"{path}: missing column(s) {', '.join(missing)}; need {','.join(PAIR_CSV_REQUIRED)}")
+            raise PairSelectionError(
+                f"{path}: missing column(s) {', '.join(missing)}; need {','.join(PAIR_CSV_REQUIRED)}"
+            )
         pairs = []
         for line, row in enumerate(reader, start=2):
             pairs.append(_pair_from_row(path, line, row))
@@ -140,7 +147,7 @@ def _field(path: Path, line: int, row: dict[str, str], column: str, kind: Callab
     try:
         return kind(row[column])
     except (TypeError, ValueError):
-        raise ValueError(f"{path}:{line}: column {column} must be a number, got {row[column]!r}") from None
+        raise PairSelectionError(f"{path}:{line}: column {column} must be a number, got {row[column]!r}") from None
 
 
 def _pair_from_row(path: Path, line: int, row: dict[str, str]) -> ScanPair:
@@ -151,7 +158,7 @@ def _pair_from_row(path: Path, line: int, row: dict[str, str]) -> ScanPair:
     if row.get("T_target_source"):
         values = row["T_target_source"].split()
         if len(values) != 16:
-            raise ValueError(f"{path}:{line}: T_target_source needs 16 numbers, got {len(values)}")
+            raise PairSelectionError(f"{path}:{line}: T_target_source needs 16 numbers, got {len(values)}")
         pose = np.array([float(v) for v in values]).reshape(4, 4)
     return ScanPair(row["sequence"].strip(), source, target, pose, distance, overlap)
 
@@ -176,18 +183,24 @@ def pairs_of_archive(
     protocol: str = "eval",
     seed: int = 0,
     i_max: int = 1,
+    stride: int | None = None,
 ) -> list[ScanPair]:
-    """Evaluation ("eval") or training ("train") pairs of the given sequences of an archive."""
+    """Evaluation ("eval") or training ("train") pairs of the given sequences of an archive.
+
+    ``stride``: training pairs start every this many frames (default: the archive's, EYOC's 11 on KITTI and
+    folders, 8 key frames on nuScenes).
+    """
     rng = np.random.default_rng(seed)
     pairs: list[ScanPair] = []
     for k, sequence in enumerate(sequences):
         index = archive.index(sequence)
         if protocol == "eval":
             if index.T_world_sensor is None:
-                raise ValueError(f"sequence {sequence} has no poses: evaluation pairs need them (give --pairs)")
+                raise PairSelectionError(f"sequence {sequence} has no poses: evaluation pairs need them (give --pairs)")
             pairs.extend(evaluation_pairs(index, seed=seed + k))
         elif protocol == "train":
-            pairs.extend(training_pairs(index, i_max, rng, archive.train_start_every, archive.train_max_distance_m))
+            start_every = stride or archive.train_start_every
+            pairs.extend(training_pairs(index, i_max, rng, start_every, archive.train_max_distance_m))
         else:
             raise ValueError(f"unknown pair protocol {protocol!r}; valid: eval, train")
     return pairs
@@ -210,3 +223,38 @@ def attach_ground_truth(archive: Archive, pairs: Iterable[ScanPair]) -> list[Sca
                 pair = with_ground_truth(index, pair.source, pair.target)
         out.append(pair)
     return out
+
+
+def check_listed_pairs(archive: Archive, pairs: Sequence[ScanPair], where: str) -> None:
+    """Refuse a pair list naming a sequence or frame the archive does not have (``where``: the list's name).
+
+    A listed frame id is the archive's (a folder's file-stem number); one that is absent is a mistake in the
+    list, not a scan that failed to read.
+    """
+    if not pairs:
+        raise PairSelectionError(f"{where}: no pairs listed")
+    sequences = set(archive.sequences())
+    frames: dict[str, set[int]] = {}
+    for k, pair in enumerate(pairs, start=1):
+        if pair.sequence not in sequences:
+            valid = ", ".join(sorted(sequences))
+            raise PairSelectionError(
+                f"{where}: pair {k} ({pair.pair_id}): no sequence {pair.sequence!r}; valid: {valid}"
+            )
+        if pair.sequence not in frames:
+            frames[pair.sequence] = set(archive.index(pair.sequence).frames.tolist())
+        absent = [f for f in (pair.source, pair.target) if f not in frames[pair.sequence]]
+        if absent:
+            present = sorted(frames[pair.sequence])
+            raise PairSelectionError(
+                f"{where}: pair {k} ({pair.pair_id}): no frame {absent[0]} in sequence {pair.sequence} "
+                f"(frames {_span(present)})"
+            )
+
+
+def _span(frames: list[int]) -> str:
+    """A short description of a frame list: ``0..8`` when contiguous, else the first few."""
+    if frames == list(range(frames[0], frames[0] + len(frames))):
+        return f"{frames[0]}..{frames[-1]}"
+    head = ", ".join(map(str, frames[:6]))
+    return head + (f", ... ({len(frames)} frames)" if len(frames) > 6 else "")

@@ -20,14 +20,33 @@ DATASETS = ("kitti", "nuscenes", "folder")
 LABELERS = ("nn", "eyoc", "caesar")
 
 
-class PairSelection(BaseModel):
-    """Which pairs of the archive to label."""
+class ListedPair(BaseModel):
+    """One pair of an explicit list: frame ids as the archive numbers them (a folder's file-stem numbers)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+    sequence: str = Field(..., min_length=1)
+    source: int = Field(..., ge=0, description="frame id of the source scan")
+    target: int = Field(..., ge=0, description="frame id of the target scan")
+
+
+class PairSelection(BaseModel):
+    """Which pairs of the archive to label: an explicit list, or the pairs a protocol draws."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    listed: tuple[ListedPair, ...] = Field(
+        (), max_length=1_000_000, description="label exactly these pairs; protocol, split and sequences then unused"
+    )
     protocol: Literal["train", "eval"] = Field("train", description="training pairs (I ~ U{1..i_max}) or eval bins")
     split: str | None = Field("train", description="archive split whose sequences are used (None: all)")
     sequences: tuple[str, ...] = Field((), description="explicit sequences; overrides split when non-empty")
     i_max: int = Field(1, ge=1, le=1000, description="largest frame interval of training pairs")
+    stride: int | None = Field(
+        None,
+        ge=1,
+        le=100_000,
+        description="training pairs start every this many frames (None: the archive's, EYOC's 11 on KITTI and "
+        "folders, 8 key frames on nuScenes)",
+    )
     seed: int = Field(0, ge=0, description="seed of the pair sampling")
     max_pairs: int | None = Field(None, ge=1, description="cap on the number of pairs (the first ones kept)")
 
@@ -39,7 +58,11 @@ class TeacherSpec(BaseModel):
     version: str = Field(..., min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")
     checkpoint: str | None = Field(None, description="path of an FCGF checkpoint; None = random init")
     random_seed: int = Field(0, ge=0, description="seed of the random init when checkpoint is None")
-    small: bool = Field(False, description="random init of the small FCGF variant (demo / tests)")
+    small: bool = Field(
+        False,
+        description="random init of the narrow FCGF (16/32/64/96 channels, for CPU runs) instead of the paper's "
+        "full-size one; a checkpoint brings its own size",
+    )
 
 
 class SegmenterSpec(BaseModel):
@@ -47,6 +70,36 @@ class SegmenterSpec(BaseModel):
     name: str = Field("unet", min_length=1)
     checkpoint: str | None = None
     options: dict[str, Any] = Field(default_factory=dict)
+
+
+class ArchiveOptions(BaseModel):
+    """How a folder archive is read (the defaults read KITTI-like folders; other layouts take none of these)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    poses: str | None = Field(
+        None,
+        min_length=1,
+        description="pose file, relative to each sequence folder or absolute (None: poses.txt, "
+        "else poses.tum, when present)",
+    )
+    poses_format: Literal["kitti", "tum"] | None = Field(
+        None,
+        description="kitti: 12 numbers per line (row-major 3x4 T_world_lidar); tum: timestamp tx ty tz qx qy "
+        "qz qw; None: tum for a .tum file, else kitti",
+    )
+    bin_fields: int = Field(4, ge=3, le=64, description="float32 values per point in .bin files (x, y, z first)")
+    frame_ids: Literal["stem", "index"] = Field(
+        "stem",
+        description="stem: file stem numbers where every stem is a number, else name-order indices; index: "
+        "name-order indices always",
+    )
+    intensity_scale: float | None = Field(
+        None, gt=0, description="intensity divisor; None: per scan, a maximum above 1 is 0-255, above 255 0-65535"
+    )
+
+    def given(self) -> dict[str, Any]:
+        """The options that differ from the defaults (what the folder reader is opened with)."""
+        return self.model_dump(exclude_defaults=True)
 
 
 # The caesar labeler's rule in the JSON schema too (what OpenAPI clients and fuzzers read): segmenter required.
@@ -62,6 +115,7 @@ class JobSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=_CAESAR_NEEDS_A_SEGMENTER)
     dataset: Literal["kitti", "nuscenes", "folder"] = "kitti"
     archive_root: str = Field(..., min_length=1, description="root of the archive (under a configured data root)")
+    archive_options: ArchiveOptions = Field(ArchiveOptions(), description="how a folder archive is read")
     pairs: PairSelection = PairSelection()
     teacher: TeacherSpec
     labeler: Literal["nn", "eyoc", "caesar"] = "caesar"  # before segmenter: its validator reads the labeler
@@ -90,6 +144,13 @@ class JobSpec(BaseModel):
         "cpu", pattern=r"^(cpu|cuda(:[0-9]+)?)$", description="torch device of the labeler actors ('cpu', 'cuda:0')"
     )
 
+    @field_validator("archive_options")
+    @classmethod
+    def _archive_options(cls, value: ArchiveOptions, info: ValidationInfo) -> ArchiveOptions:
+        if value.given() and info.data.get("dataset") != "folder":
+            raise ValueError(f"archive_options {sorted(value.given())} read folder archives only")
+        return value
+
     @field_validator("segmenter")
     @classmethod
     def _segmenter(cls, value: SegmenterSpec | None, info: ValidationInfo) -> SegmenterSpec | None:
@@ -99,7 +160,14 @@ class JobSpec(BaseModel):
 
     def spec_hash(self) -> str:
         """Stable hash of the spec: the idempotency key when the client gives none."""
-        canonical = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        fields = self.model_dump(mode="json")
+        # fields at their defaults that older specs did not have are left out: such a spec hashes as it did
+        if not self.archive_options.given():
+            del fields["archive_options"]
+        for name in ("listed", "stride"):
+            if not fields["pairs"][name]:
+                del fields["pairs"][name]
+        canonical = json.dumps(fields, sort_keys=True, separators=(",", ":"))
         return hashlib.blake2b(canonical.encode(), digest_size=16).hexdigest()
 
 

@@ -4,41 +4,51 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated, Any
 
 import typer
 
 from service.cli_cache import cache_app
-from service.cli_common import open_archive_option, select_sequences
+from service.cli_common import (
+    EXIT_FAILED_ROWS,
+    CaesarGroup,
+    DatasetOpt,
+    DeviceOpt,
+    SeedOpt,
+    SequencesOpt,
+    SmallOpt,
+    bad_input,
+    debug_option,
+    folder_reader_options,
+    open_archive_option,
+    refused_as,
+    select_sequences,
+)
 from service.cli_demo import register as register_demo_command
 from service.cli_label_pair import register as register_label_pair_command
 from service.cli_seg import seg_app
 from service.cli_service import register as register_service_commands
+from service.cli_synth import register as register_synth_command
 from service.cli_train import register as register_train_command
-
-if TYPE_CHECKING:
-    from pipeline.synth.archive import SynthConfig
 
 # rich_markup_mode=None: help texts print literally (rich would turn "00:train:300" into an emoji shortcode)
 app = typer.Typer(
     name="caesar",
+    cls=CaesarGroup,
     no_args_is_help=True,
     add_completion=False,
     rich_markup_mode=None,
-    help="CAESAR pseudo-label service",
+    help="CAESAR pseudo-label service. Exit codes: 0 every pair ok, 3 finished with failed rows, 1 the job "
+    "failed, 2 bad input.",
 )
+app.callback()(debug_option)
 app.add_typer(seg_app, name="seg", help="the frozen segmentation model: train and evaluate")
 app.add_typer(cache_app, name="cache", help="the scan cache: build it for an archive, its statistics")
 register_service_commands(app)  # serve, label, jobs, store
 register_train_command(app)  # train: the unsupervised loop
 register_demo_command(app)  # demo: the whole product on the embedded default
 register_label_pair_command(app)  # label-pair: one pair, the stage table
-
-
-class Dataset(str, Enum):
-    kitti = "kitti"
-    nuscenes = "nuscenes"
-    folder = "folder"
+register_synth_command(app)  # synth: the synthetic archive
 
 
 class Protocol(str, Enum):
@@ -46,29 +56,35 @@ class Protocol(str, Enum):
     train = "train"
 
 
-DatasetOpt = Annotated[Dataset, typer.Option(help="archive layout")]
 RootOpt = Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root folder")]
-SequencesOpt = Annotated[
-    str | None, typer.Option(help="comma-separated sequences (KITTI numbers or nuScenes scene names)")
-]
 SplitOpt = Annotated[
     str | None,
-    typer.Option(help="split used when --sequences is not given: train, val or test (default: test; folder: all)"),
+    typer.Option(
+        help="split used when --sequences is not given: train, val or test (default: test; folders have none)"
+    ),
 ]
-SeedOpt = Annotated[int, typer.Option(help="random seed (pairs and estimator)")]
 
 
 @app.command()
+@folder_reader_options
 def pairs(
-    dataset: DatasetOpt = Dataset.kitti,
+    dataset: DatasetOpt = "kitti",
     root: RootOpt = Path("."),
     out: Annotated[Path, typer.Option(help="CSV file to write")] = Path("pairs.csv"),
     sequences: SequencesOpt = None,
     split: SplitOpt = None,
     protocol: Annotated[Protocol, typer.Option(help="eval: distance bins; train: intervals 1..I_max")] = Protocol.eval,
     i_max: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 1,
+    stride: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="training pairs start every this many frames (default: EYOC's 11 on KITTI and folders, 8 on nuScenes)",
+        ),
+    ] = None,
     overlap: Annotated[bool, typer.Option(help="also estimate each pair's overlap (reads both scans)")] = False,
     seed: SeedOpt = 0,
+    folder: dict[str, Any] | None = None,
 ) -> None:
     """Write scan pairs with their ground-truth relative pose T_target_source, distance and overlap."""
     from dataclasses import replace
@@ -78,8 +94,11 @@ def pairs(
     from pipeline.geometry import overlap_ratio
     from pipeline.pairs import pairs_of_archive, write_pairs_csv
 
-    archive = open_archive_option(dataset.value, root)
-    found = pairs_of_archive(archive, select_sequences(archive, sequences, split, "test"), protocol.value, seed, i_max)
+    archive = open_archive_option(dataset, root, folder)
+    chosen = select_sequences(archive, sequences, split, "test")
+    found = pairs_of_archive(archive, chosen, protocol.value, seed, i_max, stride=stride)
+    if not found:
+        bad_input(no_pairs_found(archive, chosen, protocol.value), "--sequences/--split/--protocol")
     if overlap:
         found = [
             replace(
@@ -98,33 +117,51 @@ def pairs(
     typer.echo(f"wrote {len(found)} pairs to {out}")
 
 
+def no_pairs_found(archive: Any, sequences: list[str], protocol: str) -> str:
+    """What a selection without pairs searched: the sequences, their frame counts, the protocol's rule."""
+    counts = ", ".join(f"{s} ({len(archive.index(s).frames)} frames)" for s in sequences)
+    rule = "distance bins 5-50 m" if protocol == "eval" else "a pair every --stride frames"
+    return f"no {protocol} pairs ({rule}) in {archive.root}, sequences {counts}; give --pairs CSV to list pairs"
+
+
 @app.command("eval")
+@folder_reader_options
 def evaluate(
-    dataset: DatasetOpt = Dataset.kitti,
+    dataset: DatasetOpt = "kitti",
     root: RootOpt = Path("."),
     out: Annotated[Path, typer.Option(help="JSON report to write")] = Path("report.json"),
     sequences: SequencesOpt = None,
     split: SplitOpt = None,
     pairs_file: Annotated[
-        Path | None, typer.Option("--pairs", exists=True, dir_okay=False, help="CSV with sequence,source,target")
+        Path | None,
+        typer.Option(
+            "--pairs", exists=True, dir_okay=False, help="CSV with sequence,source,target (frame ids) to evaluate"
+        ),
     ] = None,
     features: Annotated[str, typer.Option(help="fpfh, or the path of an FCGF checkpoint")] = "fpfh",
     voxel: Annotated[float, typer.Option(min=0.01, help="voxel size (m) of the features")] = 0.3,
     estimator: Annotated[str, typer.Option(help="estimator: ransac, sc2")] = "ransac",
     max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations at most")] = 4_000_000,
     max_pairs_per_bin: Annotated[int | None, typer.Option(min=1, help="evenly subsample each bin (quick runs)")] = None,
-    device: Annotated[str, typer.Option(help="torch device of learned features (cpu, cuda, cuda:1)")] = "cpu",
+    device: DeviceOpt = "cpu",
     seed: SeedOpt = 0,
+    folder: dict[str, Any] | None = None,
 ) -> None:
-    """Register pairs and write a JSON report with RR per distance bin and mRR."""
+    """Register pairs and write a JSON report with RR per distance bin and mRR (exit code 3: unreadable pairs)."""
     from pydantic import ValidationError
 
     from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
-    from pipeline.pairs import attach_ground_truth, pairs_of_archive, read_pairs_csv
+    from pipeline.pairs import (
+        PairSelectionError,
+        attach_ground_truth,
+        check_listed_pairs,
+        pairs_of_archive,
+        read_pairs_csv,
+    )
     from pipeline.registration import ESTIMATORS, FpfhConfig, RansacConfig, make_features
 
     _known(estimator, ESTIMATORS, "--estimator")
-    try:
+    with refused_as(None, ValidationError):
         config = EvalConfig(
             features=features,
             estimator=estimator,
@@ -134,76 +171,43 @@ def evaluate(
             device=device,
             seed=seed,
         )
+    with refused_as("--features", ValueError):
         extractor = make_features(config.features, config.fpfh, config.device)
-    except ValidationError as error:
-        raise typer.BadParameter(str(error)) from None
-    except ValueError as error:
-        raise typer.BadParameter(str(error), param_hint="--features") from None
-    archive = open_archive_option(dataset.value, root)
+    archive = open_archive_option(dataset, root, folder)
     if pairs_file is not None:
-        try:
-            chosen = attach_ground_truth(archive, read_pairs_csv(pairs_file))
-        except ValueError as error:
-            raise typer.BadParameter(str(error), param_hint="--pairs") from None
+        with refused_as("--pairs", PairSelectionError):
+            listed = read_pairs_csv(pairs_file)
+            check_listed_pairs(archive, listed, str(pairs_file))
+        chosen = attach_ground_truth(archive, listed)
     else:
-        chosen = pairs_of_archive(archive, select_sequences(archive, sequences, split, "test"), "eval", seed)
+        searched = select_sequences(archive, sequences, split, "test")
+        chosen = pairs_of_archive(archive, searched, "eval", seed)
+        if not chosen:
+            bad_input(no_pairs_found(archive, searched, "eval"), "--sequences/--split")
     report = run_evaluation(archive, chosen, config, extractor=extractor)
     write_report(report, out)
     typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}"))
+    typer.echo(f"report: {out}")
     if report.n_errors:
         typer.echo(f"{report.n_errors} pair(s) could not be read; see 'error' in {out}")
-    typer.echo(f"report: {out}")
+        raise typer.Exit(EXIT_FAILED_ROWS)
 
 
 def _known(name: str, registry: dict, option: str) -> None:
     if name not in registry:
-        raise typer.BadParameter(f"unknown {name!r}; valid: {', '.join(sorted(registry))}", param_hint=option)
-
-
-@app.command()
-def synth(
-    out: Annotated[Path, typer.Option(help="folder to write kitti/ and nuscenes/ into")] = Path("data/synth"),
-    sequences: Annotated[
-        str, typer.Option(help="NAME:SPLIT:FRAMES list (10 Hz frames), e.g. 00:train:300,06:val:150,08:test:300")
-    ] = "00:train:300,06:val:150,08:test:300",
-    layouts: Annotated[str, typer.Option(help="comma-separated: kitti, nuscenes")] = "kitti,nuscenes",
-    seed: Annotated[int, typer.Option(help="seed of the synthetic world (scenes, trajectories, sensor noise)")] = 0,
-) -> None:
-    """Generate the synthetic LiDAR archive (KITTI and nuScenes layouts, SemanticKITTI labels)."""
-    from pydantic import ValidationError
-
-    from pipeline.synth.archive import SynthConfig, parse_sequences
-
-    try:
-        config = SynthConfig(
-            seed=seed, sequences=parse_sequences(sequences), layouts=tuple(s.strip() for s in layouts.split(","))
-        )
-    except (ValueError, ValidationError) as error:
-        raise typer.BadParameter(str(error)) from None
-    _synthesize(out, config)
-
-
-def _synthesize(out: Path, config: SynthConfig) -> None:
-    from tqdm import tqdm
-
-    from pipeline.synth.archive import synthesize
-
-    with tqdm(total=config.n_scans(), desc="simulating", unit="scan") as bar:
-        reports = synthesize(out, config, on_scan=lambda: bar.update())
-    for r in reports:
-        typer.echo(f"{r.layout:>9}: {r.scans} {r.lidar} scans in {r.seconds:.1f} s ({r.scans_per_s:.1f} scans/s)")
-    typer.echo(f"archive: {out}")
+        bad_input(f"unknown {name!r}; valid: {', '.join(sorted(registry))}", option)
 
 
 @app.command("train-supervised")
+@folder_reader_options
 def train_supervised(
-    dataset: DatasetOpt = Dataset.kitti,
+    dataset: DatasetOpt = "kitti",
     root: RootOpt = Path("."),
     out: Annotated[Path, typer.Option(help="run folder: checkpoints, metrics.csv, tensorboard/")] = Path(
         "runs/fcgf_supervised"
     ),
     epochs: Annotated[int, typer.Option(min=1)] = 10,
-    small: Annotated[bool, typer.Option(help="a narrow FCGF (16/32/64/96) for CPU runs and the demo")] = False,
+    small: SmallOpt = False,
     progressive: Annotated[bool, typer.Option(help="FCGF+C: I_max grows from 1 to --i-end over the epochs")] = False,
     i_end: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 11,
     batch_size: Annotated[int, typer.Option(min=1)] = 2,
@@ -213,8 +217,9 @@ def train_supervised(
     max_yaw_deg: Annotated[
         float | None, typer.Option(min=0.0, help="random yaw of the source (default: FCGF's KITTI loader, 0.4)")
     ] = None,
-    device: Annotated[str, typer.Option(help="torch device (cpu, cuda, cuda:1)")] = "cpu",
+    device: DeviceOpt = "cpu",
     seed: SeedOpt = 0,
+    folder: dict[str, Any] | None = None,
 ) -> None:
     """Train FCGF with ground-truth poses (the supervised baseline); resumes from OUT/last.pt."""
     import yaml
@@ -240,12 +245,12 @@ def train_supervised(
             seed=seed,
         )
     except ValidationError as error:
-        raise typer.BadParameter(str(error)) from None
-    archive = open_archive_option(dataset.value, root)
+        bad_input(error)
+    archive = open_archive_option(dataset, root, folder)
     try:
         trainer = SupervisedTrainer(archive, out, config, device)
     except ValueError as error:
-        raise typer.BadParameter(str(error), param_hint="--out") from None
+        bad_input(error, "--out")
     (out / "config.yaml").write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
     if trainer.start_epoch:
         typer.echo(f"resuming {out} at epoch {trainer.start_epoch}")

@@ -3,21 +3,30 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from service.cli_common import open_archive_option, select_sequences
+from service.cli_common import (
+    DatasetOpt,
+    DeviceOpt,
+    SegmenterOpt,
+    bad_input,
+    folder_reader_options,
+    open_archive_option,
+    select_sequences,
+)
 
 cache_app = typer.Typer(no_args_is_help=True, help="the scan cache: F_sem and saliency per scan, computed once")
 
 
 @cache_app.command("build")
+@folder_reader_options
 def build(
     archive_root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root folder")],
     cache_root: Annotated[Path, typer.Option(help="cache root (created if absent)")],
-    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes, folder")] = "kitti",
-    segmenter: Annotated[str, typer.Option(help="F_sem: unet, oracle, precomputed or a plugin")] = "unet",
+    dataset: DatasetOpt = "kitti",
+    segmenter: SegmenterOpt = "unet",
     segmenter_checkpoint: Annotated[Path | None, typer.Option(help="F_sem checkpoint (unet: caesar seg train)")] = None,
     split: Annotated[str | None, typer.Option(help="split whose sequences are cached (default: train)")] = None,
     sequences: Annotated[str | None, typer.Option(help="comma-separated sequences; overrides --split")] = None,
@@ -25,15 +34,16 @@ def build(
     precision: Annotated[str, typer.Option(help="float16 (half the bytes) or float32 (exact)")] = "float16",
     workers: Annotated[int | None, typer.Option(min=1, help="cache actors (default: one per CPU)")] = None,
     shard_size: Annotated[int, typer.Option(min=1, help="scans per actor call")] = 16,
-    device: Annotated[str, typer.Option(help="torch device of the segmenter (cpu, cuda)")] = "cpu",
+    device: DeviceOpt = "cpu",
     ray_address: Annotated[str, typer.Option(help="'local' (a private Ray) or a cluster address")] = "local",
+    folder: dict[str, Any] | None = None,
 ) -> None:
     """Fill the scan cache for the chosen sequences of an archive (resumable: valid entries are kept)."""
     from pydantic import ValidationError
     from tqdm import tqdm
 
     from pipeline.scan_cache import ScanCacheError, check_writable
-    from schemas.jobs import SegmenterSpec
+    from schemas.jobs import ArchiveOptions, SegmenterSpec
     from workers.cache_build import CacheBuildSpec, CacheBuildStats, build_cache, plan_scans
     from workers.cluster import connect
 
@@ -41,6 +51,7 @@ def build(
         spec = CacheBuildSpec(
             dataset=dataset,
             archive_root=str(archive_root.resolve()),
+            archive_options=ArchiveOptions.model_validate(folder or {}),
             cache_root=str(cache_root.resolve()),
             segmenter=SegmenterSpec(
                 name=segmenter, checkpoint=str(segmenter_checkpoint.resolve()) if segmenter_checkpoint else None
@@ -51,13 +62,13 @@ def build(
             device=device,
         )
     except ValidationError as error:
-        raise typer.BadParameter(str(error)) from None
+        bad_input(error)
     _check_segmenter(spec.segmenter.name, spec.segmenter.checkpoint)
     try:
         check_writable(spec.cache_root)
     except ScanCacheError as error:
-        raise typer.BadParameter(str(error), param_hint="--cache-root") from None
-    archive = open_archive_option(dataset, archive_root)
+        bad_input(error, "--cache-root")
+    archive = open_archive_option(dataset, archive_root, folder)
     scans = plan_scans(archive, select_sequences(archive, sequences, split, "train"))
     connect(ray_address)
     with tqdm(total=len(scans), desc="caching", unit="scan") as bar:
@@ -83,7 +94,7 @@ def _check_segmenter(name: str, checkpoint: str | None) -> None:
     try:
         make_segmenter(name, checkpoint)
     except (SegmenterError, ValueError, OSError) as error:
-        raise typer.BadParameter(str(error), param_hint="--segmenter/--segmenter-checkpoint") from None
+        bad_input(error, "--segmenter/--segmenter-checkpoint")
 
 
 @cache_app.command("stats")
@@ -94,7 +105,7 @@ def stats(cache_root: Annotated[Path, typer.Option(exists=True, file_okay=False,
     try:
         keys = cache_stats(cache_root)
     except ScanCacheError as error:
-        raise typer.BadParameter(str(error), param_hint="--cache-root") from None
+        bad_input(error, "--cache-root")
     typer.echo(f"{'key':<48} {'segmenter':<12} {'entries':>8} {'MB':>10} {'MB/entry':>9}")
     for key in keys:
         typer.echo(

@@ -120,7 +120,7 @@ def demo(
     from pipeline.supervised import AugmentConfig
     from pipeline.synth.archive import KITTI_DIR, SynthConfig, SynthSequence
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
-    from service.cli import _synthesize
+    from service.cli_synth import synthesize_archive
     from service.cli_train import evaluate_run, run_training
 
     stage = Stages(5)
@@ -134,7 +134,7 @@ def demo(
             SynthSequence(name="06", split="val", frames=val_frames),
             SynthSequence(name="08", split="test", frames=test_frames),
         )
-        _synthesize(out / "archive", SynthConfig(seed=seed, sequences=sequences, layouts=("kitti",)))
+        synthesize_archive(out / "archive", SynthConfig(seed=seed, sequences=sequences, layouts=("kitti",)))
     archive = open_archive("kitti", archive_root)
 
     seg_checkpoint = out / "segmenter" / "unet.pt"

@@ -4,40 +4,55 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from service.cli_common import open_archive_option, parse_options
+from service.cli_common import (
+    EXIT_FAILED_ROWS,
+    DatasetOpt,
+    DeviceOpt,
+    LabelerOpt,
+    SegmenterOpt,
+    SmallOpt,
+    bad_input,
+    folder_reader_options,
+    open_archive_option,
+    parse_options,
+    refused_as,
+)
 
 if TYPE_CHECKING:
     from schemas.labels import PairLabels
 
 
 def register(app: typer.Typer) -> None:
-    app.command("label-pair")(label_pair)
+    app.command("label-pair")(folder_reader_options(label_pair))
 
 
 def _scan_id(value: str, option: str) -> tuple[str, int]:
     sequence, sep, frame = value.rpartition("/")
     if not sep or not frame.isdigit():
-        raise typer.BadParameter(f"expected SEQUENCE/FRAME (e.g. 08/000010), got {value!r}", param_hint=option)
+        bad_input(f"expected SEQUENCE/FRAME (a frame id, e.g. 08/000010), got {value!r}", option)
     return sequence, int(frame)
 
 
 def label_pair(
-    source: Annotated[str, typer.Argument(help="source scan as SEQUENCE/FRAME, e.g. 08/000010")],
+    source: Annotated[
+        str, typer.Argument(help="source scan as SEQUENCE/FRAME, e.g. 08/000010 (a folder's frame id: its stem number)")
+    ],
     target: Annotated[str, typer.Argument(help="target scan as SEQUENCE/FRAME")],
     root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root")],
-    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes, folder")] = "kitti",
-    labeler: Annotated[str, typer.Option(help="caesar, eyoc or nn")] = "caesar",
+    dataset: DatasetOpt = "kitti",
+    labeler: LabelerOpt = "caesar",
     option: Annotated[list[str] | None, typer.Option(help="labeler config field KEY=VALUE (dots nest)")] = None,
     teacher: Annotated[Path | None, typer.Option(exists=True, help="FCGF checkpoint (default: random init)")] = None,
-    small: Annotated[bool, typer.Option(help="random init of the small FCGF")] = True,
-    segmenter: Annotated[str, typer.Option(help="F_sem: unet, oracle, precomputed or a plugin")] = "unet",
+    small: SmallOpt = False,
+    segmenter: SegmenterOpt = "unet",
     segmenter_checkpoint: Annotated[Path | None, typer.Option(help="F_sem checkpoint")] = None,
-    device: Annotated[str, typer.Option(help="torch device")] = "cpu",
-    seed: Annotated[int, typer.Option(help="seed of the random teacher")] = 0,
+    device: DeviceOpt = "cpu",
+    seed: Annotated[int, typer.Option(min=0, help="seed of the random teacher")] = 0,
+    folder: dict[str, Any] | None = None,
 ) -> None:
     """Label one pair; with ground-truth poses it also prints the labels' inlier ratio (tIR) and AR_gt."""
     import numpy as np
@@ -48,27 +63,30 @@ def label_pair(
     from pipeline.labeler.dcrm import average_rank_gt, dcrm
     from pipeline.labeler.runner import PairLabelingRunner, build_teacher
     from pipeline.metrics import pose_errors
-    from pipeline.pairs import attach_ground_truth
+    from pipeline.pairs import PairSelectionError, attach_ground_truth, check_listed_pairs
     from pipeline.segmentation.base import SegmenterError, make_segmenter
     from schemas.label_store import GT_INLIER_THRESHOLD_M
     from schemas.scan import ScanPair
 
     (seq_src, frame_src), (seq_tgt, frame_tgt) = _scan_id(source, "SOURCE"), _scan_id(target, "TARGET")
     if seq_src != seq_tgt:
-        raise typer.BadParameter("both scans must belong to one sequence", param_hint="SOURCE/TARGET")
-    archive = open_archive_option(dataset, root)
+        bad_input("both scans must belong to one sequence", "SOURCE/TARGET")
+    archive = open_archive_option(dataset, root, folder)
     try:
         the_labeler = make_labeler(labeler, parse_options(option, "--option"))
     except LabelerOptionsError as error:
-        raise typer.BadParameter(str(error), param_hint="--labeler/--option") from None
+        bad_input(error, "--labeler/--option")
     semantics = None
     if the_labeler.needs_semantics:
         try:
             semantics = make_segmenter(segmenter, segmenter_checkpoint, device)
         except (SegmenterError, ValueError, OSError) as error:
-            raise typer.BadParameter(str(error), param_hint="--segmenter/--segmenter-checkpoint") from None
+            bad_input(error, "--segmenter/--segmenter-checkpoint")
     model = build_teacher(str(teacher) if teacher else None, seed, small, device)
-    [pair] = attach_ground_truth(archive, [ScanPair(seq_src, frame_src, frame_tgt)])
+    listed = [ScanPair(seq_src, frame_src, frame_tgt)]
+    with refused_as("SOURCE/TARGET", PairSelectionError):
+        check_listed_pairs(archive, listed, "SOURCE/TARGET")
+    [pair] = attach_ground_truth(archive, listed)
     [row] = PairLabelingRunner(model, the_labeler, semantics, device).label(archive, [pair])
     labels = row.labels
     typer.echo(f"{pair.pair_id} with the {labeler} labeler: {labels.status} {labels.error}".rstrip())
@@ -77,7 +95,7 @@ def label_pair(
         typer.echo(f"{stage:<10}{seconds:9.3f}")
     typer.echo(f"{'total':<10}{sum(s for _, s in labels.timings):9.3f}")
     if labels.status != "ok":
-        raise typer.Exit(1)
+        raise typer.Exit(EXIT_FAILED_ROWS)
     typer.echo(quality_line(labels, labeler))
     typer.echo(confidence_line(labels))
     if pair.T_target_source is None:

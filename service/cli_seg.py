@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from service.cli_common import open_archive_option, select_sequences
+from service.cli_common import DatasetOpt, DeviceOpt, SequencesOpt, bad_input, open_archive_option, select_sequences
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -25,10 +25,7 @@ seg_app = typer.Typer(
     help="the frozen segmentation model F_sem: train, evaluate",
 )
 
-DatasetOpt = Annotated[str, typer.Option(help="archive layout: kitti, nuscenes or folder (labelled scans)")]
-SequencesOpt = Annotated[str | None, typer.Option(help="comma-separated sequences (default: the split's)")]
 MaxScansOpt = Annotated[int | None, typer.Option(min=1, help="use this many scans, evenly spaced (quick runs)")]
-DeviceOpt = Annotated[str, typer.Option(help="torch device, e.g. cpu or cuda:0")]
 ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch CPU threads (default: torch's choice)")]
 
 
@@ -78,7 +75,7 @@ def train(
             seed=seed,
         )
     except ValidationError as error:
-        raise typer.BadParameter(str(error)) from None
+        bad_input(error)
     source = open_archive_option(dataset, archive)
     keys = scan_keys(source, select_sequences(source, sequences, split, "train"), max_scans)
     typer.echo(f"training on {len(keys)} scans of {archive}; checkpoint {out}")
@@ -92,7 +89,7 @@ def train(
     try:
         logs = train_unet(source, keys, config, train_config, out, log, device, on_epoch=report)
     except ValueError as error:
-        raise typer.BadParameter(str(error)) from None
+        bad_input(error)
     if not logs:
         typer.echo(f"{out} already has {epochs} epochs; nothing to do (raise --epochs to continue)")
 
@@ -120,11 +117,11 @@ def evaluate(
     _set_threads(threads)
     scans: Iterator[Scan]
     if (root is None) == (scan is None):
-        raise typer.BadParameter("give either --root (an archive) or --scan with --labels (one scan)")
+        bad_input("give either --root (an archive) or --scan with --labels (one scan)")
     try:
         model = make_segmenter(segmenter, checkpoint, device, **_options(option or []))
     except SegmenterError as error:
-        raise typer.BadParameter(str(error), param_hint="--segmenter/--checkpoint/--option") from None
+        bad_input(error, "--segmenter/--checkpoint/--option")
     if scan is not None:
         source, scans = f"{scan}", iter([_read_scan(scan, labels)])
     elif root is not None:
@@ -134,7 +131,7 @@ def evaluate(
     try:
         scores, per_scan = evaluate_segmenter(model, scans)
     except (SegmenterError, ValueError) as error:
-        raise typer.BadParameter(str(error)) from None
+        bad_input(error)
     typer.echo(format_iou_table(scores, f"{segmenter} on {source}"))
     out.write_text(json.dumps(_report(segmenter, checkpoint, source, scores, per_scan), indent=2))
     typer.echo(f"report: {out}")
@@ -155,7 +152,7 @@ def _ints(text: str, option: str) -> Any:
     try:
         return tuple(int(s) for s in _names(text))
     except ValueError:
-        raise typer.BadParameter(f"expected comma-separated integers, got {text!r}", param_hint=option) from None
+        bad_input(f"expected comma-separated integers, got {text!r}", option)
 
 
 def _options(items: list[str]) -> dict[str, Any]:
@@ -164,7 +161,7 @@ def _options(items: list[str]) -> dict[str, Any]:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
-            raise typer.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="--option")
+            bad_input(f"expected KEY=VALUE, got {item!r}", "--option")
         try:
             options[key.strip()] = json.loads(value)
         except json.JSONDecodeError:
@@ -179,7 +176,7 @@ def _archive_keys(archive: Archive, sequences: list[str], max_scans: int | None)
     try:
         return scan_keys(archive, sequences, max_scans)
     except (ArchiveError, ValueError) as error:
-        raise typer.BadParameter(str(error), param_hint="--sequences") from None
+        bad_input(error, "--sequences")
 
 
 def _read_scan(scan: Path, labels: Path | None) -> Scan:
@@ -189,13 +186,13 @@ def _read_scan(scan: Path, labels: Path | None) -> Scan:
     from schemas.semantics import raw_to_train
 
     if labels is None:
-        raise typer.BadParameter("--scan needs --labels (the ground truth to score against)", param_hint="--labels")
+        bad_input("--scan needs --labels (the ground truth to score against)", "--labels")
     try:
         data = read_bytes(scan)
         cloud = bin_from_bytes(data, 4, scan)  # (N, 4) x, y, z, reflectance
         train_ids = raw_to_train(read_label(labels, len(cloud)))
     except ArchiveError as error:
-        raise typer.BadParameter(str(error), param_hint="--scan/--labels") from None
+        bad_input(error, "--scan/--labels")
     frame = int(scan.stem) if scan.stem.isdigit() else 0
     return build_scan(scan.parent.name, frame, data, scan, cloud[:, :3], cloud[:, 3], None, train_ids)
 

@@ -13,7 +13,19 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from service.cli_common import parse_options
+from service.cli_common import (
+    EXIT_FAILED_ROWS,
+    EXIT_JOB_FAILED,
+    DatasetOpt,
+    DeviceOpt,
+    LabelerOpt,
+    SeedOpt,
+    SmallOpt,
+    bad_input,
+    folder_reader_options,
+    parse_options,
+    refused_as,
+)
 
 if TYPE_CHECKING:
     import httpx
@@ -21,6 +33,7 @@ if TYPE_CHECKING:
     from schemas.jobs import JobProgress, JobSpec
 
 DEFAULT_URL = "http://127.0.0.1:8000"
+FIRST_REASONS = 3  # failed rows a finished job's summary names
 UrlOpt = Annotated[str, typer.Option(envvar="CAESAR_URL", help="base URL of the service")]
 TokenOpt = Annotated[
     str | None, typer.Option(envvar="CAESAR_TOKEN", help="bearer token of the service (env CAESAR_TOKEN)")
@@ -32,7 +45,7 @@ store_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="label
 def register(app: typer.Typer) -> None:
     """Add the service's commands to the ``caesar`` app."""
     app.command()(serve)
-    app.command()(label)
+    app.command()(folder_reader_options(label))
     app.command()(jobs)
     app.add_typer(store_app, name="store", help="label stores: statistics of a committed epoch")
 
@@ -51,7 +64,7 @@ def serve(
     try:
         settings = Settings.from_env()
     except SettingsError as error:
-        raise typer.BadParameter(str(error), param_hint="CAESAR_* environment") from None
+        bad_input(error, "CAESAR_* environment")
     # one worker on purpose: a second would be a second driver and a second writer of the job table
     uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, workers=1)
 
@@ -60,23 +73,43 @@ def label(
     archive_root: Annotated[str, typer.Option(help="archive root (under one of the service's data roots)")],
     store: Annotated[str, typer.Option(help="label store: a name under the store roots, or a path")],
     teacher_version: Annotated[str, typer.Option(help="name of the teacher (stored in every row)")],
-    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes or folder")] = "kitti",
-    epoch: Annotated[int, typer.Option(min=0)] = 0,
+    dataset: DatasetOpt = "kitti",
+    epoch: Annotated[int, typer.Option(min=0, help="store epoch the rows are published as")] = 0,
     teacher_checkpoint: Annotated[str | None, typer.Option(help="FCGF checkpoint; default: random init")] = None,
-    small: Annotated[bool, typer.Option(help="random init of the small FCGF (demo / tests)")] = False,
-    labeler: Annotated[str, typer.Option(help="nn, eyoc or caesar")] = "caesar",
+    small: SmallOpt = False,
+    labeler: LabelerOpt = "caesar",
     option: Annotated[
         list[str] | None, typer.Option("--option", "-o", help="labeler option KEY=VALUE (value parsed as JSON)")
     ] = None,
     segmenter: Annotated[str | None, typer.Option(help="segmenter name (F_sem), e.g. unet")] = None,
     segmenter_checkpoint: Annotated[str | None, typer.Option(help="segmenter checkpoint")] = None,
-    split: Annotated[str | None, typer.Option(help="archive split of the pairs")] = "train",
+    pairs_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--pairs",
+            exists=True,
+            dir_okay=False,
+            help="CSV with sequence,source,target (frame ids): label exactly these pairs (--split, --sequences, "
+            "--i-max and --stride then do not apply)",
+        ),
+    ] = None,
+    split: Annotated[
+        str | None, typer.Option(help="archive split of the pairs (default: train; folder archives have none)")
+    ] = None,
     sequences: Annotated[str | None, typer.Option(help="comma-separated sequences (overrides --split)")] = None,
-    i_max: Annotated[int, typer.Option(min=1, help="largest frame interval")] = 1,
+    i_max: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 1,
+    stride: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="a training pair starts every this many frames (default: EYOC's 11 on KITTI and folders, 8 key "
+            "frames on nuScenes)",
+        ),
+    ] = None,
     max_pairs: Annotated[int | None, typer.Option(min=1, help="label only the first N pairs")] = None,
-    shard_size: Annotated[int, typer.Option(min=1, help="pairs per shard")] = 8,
-    device: Annotated[str, typer.Option(help="torch device of the labeler actors")] = "cpu",
-    seed: Annotated[int, typer.Option(min=0)] = 0,
+    shard_size: Annotated[int, typer.Option(min=1, help="pairs per shard (one Ray task, one SATR batch)")] = 8,
+    device: DeviceOpt = "cpu",
+    seed: SeedOpt = 0,
     min_confidence: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="report the pairs whose label confidence is below this")
     ] = 0.0,
@@ -86,12 +119,25 @@ def label(
     local: Annotated[bool, typer.Option(help="run in this process on a local Ray instead of a service")] = False,
     workers: Annotated[int | None, typer.Option(min=1, help="labeler actors (--local)")] = None,
     wait: Annotated[bool, typer.Option(help="follow the job until it ends")] = True,
+    folder: dict[str, Any] | None = None,
 ) -> None:
-    """Label the pairs of an archive into a store epoch: through the service, or here with --local."""
+    """Label the pairs of an archive into a store epoch: through the service, or here with --local.
+
+    Exit codes: 0 every pair ok, 3 the job finished with failed rows, 1 the job failed, 2 bad input.
+    """
+    if split is not None and dataset == "folder":
+        bad_input("folder archives have no splits; choose with --sequences or --pairs", "--split")
+    selection: dict[str, Any] = {"max_pairs": max_pairs}
+    if pairs_file is not None:
+        selection["listed"] = _listed_pairs(pairs_file)
+    else:
+        selection |= {"sequences": _csv(sequences), "i_max": i_max, "stride": stride, "seed": seed}
+        selection["split"] = None if dataset == "folder" else (split or "train")
     spec = _spec(
         dataset=dataset,
         archive_root=archive_root,
-        pairs={"split": split, "sequences": _csv(sequences), "i_max": i_max, "seed": seed, "max_pairs": max_pairs},
+        archive_options=folder or {},
+        pairs=selection,
         teacher={"version": teacher_version, "checkpoint": teacher_checkpoint, "small": small},
         segmenter=None if segmenter is None else {"name": segmenter, "checkpoint": segmenter_checkpoint},
         labeler=labeler,
@@ -102,9 +148,36 @@ def label(
         device=device,
         min_confidence=min_confidence,
     )
-    final = _label_locally(spec, workers) if local else _label_remotely(spec, url, token, idempotency_key, wait)
-    if final is not None and final.state != "succeeded":
-        raise typer.Exit(1)
+    local_or_remote = (
+        _label_locally(spec, workers) if local else _label_remotely(spec, url, token, idempotency_key, wait)
+    )
+    final, reasons = local_or_remote
+    if final is None:
+        return
+    if max_pairs is not None and final.pairs_total < max_pairs:
+        typer.echo(f"the selection gave {final.pairs_total} pairs, fewer than --max-pairs {max_pairs}")
+    if final.state != "succeeded":
+        raise typer.Exit(EXIT_JOB_FAILED)
+    if final.pairs_failed:
+        typer.echo(
+            f"{final.pairs_failed} of {final.pairs_total} pairs failed" + ("; first reasons:" if reasons else "")
+        )
+        for reason in reasons:
+            typer.echo(f"  {reason}")
+        if not reasons:
+            typer.echo(f"  their reasons: caesar store stats {spec.store} --epoch {spec.epoch}")
+        raise typer.Exit(EXIT_FAILED_ROWS)
+
+
+def _listed_pairs(path: Path) -> list[dict[str, Any]]:
+    """``--pairs``: the CSV's pairs as the job spec lists them; a bad file is bad input naming its line."""
+    from pipeline.pairs import PairSelectionError, read_pairs_csv
+
+    with refused_as("--pairs", PairSelectionError, UnicodeDecodeError):
+        listed = read_pairs_csv(path)
+    if not listed:
+        bad_input(f"{path}: no pairs listed", "--pairs")
+    return [{"sequence": p.sequence, "source": p.source, "target": p.target} for p in listed]
 
 
 def jobs(
@@ -138,11 +211,11 @@ def store_stats(
     from service.stores import LOW_CONFIDENCE, StoreNotFound, epoch_stats
 
     if not objstore.is_remote(store) and not Path(store).is_dir():
-        raise typer.BadParameter(f"{store}: no such folder", param_hint="STORE")
+        bad_input(f"{store}: no such folder", "STORE")
     try:
         stats = epoch_stats(objstore.normalize(store), store, epoch, failed_limit)
     except StoreNotFound as error:
-        raise typer.BadParameter(str(error), param_hint="STORE/--epoch") from None
+        bad_input(error, "STORE/--epoch")
     if as_json:
         typer.echo(stats.model_dump_json(indent=1))
         return
@@ -183,7 +256,7 @@ def _spec(**fields: Any) -> JobSpec:
         return JobSpec.model_validate(fields)
     except ValidationError as error:
         names = ", ".join(".".join(str(p) for p in e["loc"]) for e in error.errors())
-        raise typer.BadParameter(f"invalid job ({names}): {error}") from None
+        bad_input(f"invalid job ({names}): {error}")
 
 
 def _csv(value: str | None) -> tuple[str, ...]:
@@ -212,10 +285,13 @@ def _checked(response: httpx.Response) -> dict[str, Any]:
         detail = response.text
     if isinstance(detail, list):  # validation errors: name the fields
         detail = "; ".join(f"{'.'.join(str(p) for p in d.get('loc', []))}: {d.get('msg', '')}" for d in detail)
-    raise typer.BadParameter(f"the service answered {response.status_code}: {detail}")
+    bad_input(f"the service answered {response.status_code}: {detail}")
 
 
-def _label_remotely(spec: JobSpec, url: str, token: str | None, key: str | None, wait: bool) -> JobProgress | None:
+def _label_remotely(
+    spec: JobSpec, url: str, token: str | None, key: str | None, wait: bool
+) -> tuple[JobProgress | None, list[str]]:
+    """Submit the job and follow it: its final progress (None without --wait) and the first failed rows."""
     import httpx
 
     from schemas.jobs import TERMINAL_STATES, JobProgress
@@ -228,7 +304,7 @@ def _label_remotely(spec: JobSpec, url: str, token: str | None, key: str | None,
             verb = "submitted" if response.status_code == 201 else "already exists:"
             typer.echo(f"job {verb} {job['id']} ({url}/jobs/{job['id']})")
             if not wait:
-                return None
+                return None, []
             with _bar() as bar:
                 while True:
                     _update_bar(bar, job["pairs_total"], job["pairs_done"], job["state"], job["pairs_failed"])
@@ -236,15 +312,25 @@ def _label_remotely(spec: JobSpec, url: str, token: str | None, key: str | None,
                         break
                     time.sleep(1.0)
                     job = _checked(client.get(f"/jobs/{job['id']}"))
+            reasons = []
+            if job["pairs_failed"]:
+                stats = client.get(f"/stores/{spec.store}/epochs/{spec.epoch}/stats")
+                reasons = _first_reasons(stats.json()["failed_pairs"]) if stats.is_success else []
     except httpx.HTTPError as error:
-        raise typer.BadParameter(f"cannot reach the service at {url}: {error}", param_hint="--url") from None
+        bad_input(f"cannot reach the service at {url}: {error}", "--url")
     fields = {k: job[k] for k in ("shards", "pairs_total", "pairs_done", "pairs_failed", "error")}
     final = JobProgress.model_validate(fields | {"state": job["state"]})
     _report(final, job["id"])
-    return final
+    return final, reasons
 
 
-def _label_locally(spec: JobSpec, workers: int | None) -> JobProgress:
+def _first_reasons(failed_pairs: list[dict[str, Any]]) -> list[str]:
+    """The first failed rows of an epoch as ``pair_id: reason`` lines."""
+    return [f"{p['pair_id']}: {p['error']}" for p in failed_pairs[:FIRST_REASONS]]
+
+
+def _label_locally(spec: JobSpec, workers: int | None) -> tuple[JobProgress, list[str]]:
+    """Run the job on a local Ray: its final progress and the first failed rows."""
     import uuid
 
     from workers import cluster, driver
@@ -263,7 +349,14 @@ def _label_locally(spec: JobSpec, workers: int | None) -> JobProgress:
     finally:
         cluster.shutdown()
     _report(final, job_id)
-    return final
+    reasons = []
+    if final.pairs_failed:
+        from pipeline import objstore
+        from service.stores import epoch_stats
+
+        stats = epoch_stats(objstore.normalize(spec.store), spec.store, spec.epoch, FIRST_REASONS)
+        reasons = _first_reasons([p.model_dump() for p in stats.failed_pairs])
+    return final, reasons
 
 
 def _bar() -> Any:

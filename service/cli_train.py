@@ -5,11 +5,22 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from service.cli_common import open_archive_option, parse_options
+from service.cli_common import (
+    DatasetOpt,
+    DeviceOpt,
+    LabelerOpt,
+    SeedOpt,
+    SegmenterOpt,
+    SmallOpt,
+    bad_input,
+    folder_reader_options,
+    open_archive_option,
+    parse_options,
+)
 
 if TYPE_CHECKING:
     from pipeline.student.loop import EpochRecord, LoopConfig
@@ -17,7 +28,7 @@ if TYPE_CHECKING:
 
 
 def register(app: typer.Typer) -> None:
-    app.command("train")(train)
+    app.command("train")(folder_reader_options(train))
 
 
 def train(
@@ -25,21 +36,24 @@ def train(
     out: Annotated[Path, typer.Option(help="run folder: store/, teachers/, checkpoints/, epochs.csv, plots")] = Path(
         "runs/caesar"
     ),
-    dataset: Annotated[str, typer.Option(help="archive layout: kitti, nuscenes, folder")] = "kitti",
+    dataset: DatasetOpt = "kitti",
     epochs: Annotated[int, typer.Option(min=1)] = 4,
     i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch (progressive training)")] = 11,
-    labeler: Annotated[str, typer.Option(help="caesar, eyoc or nn")] = "caesar",
+    labeler: LabelerOpt = "caesar",
     labeler_option: Annotated[
         list[str] | None, typer.Option(help="labeler config field, KEY=VALUE (dots nest), repeatable")
     ] = None,
-    segmenter: Annotated[str, typer.Option(help="F_sem: unet, oracle, precomputed or a plugin")] = "unet",
+    segmenter: SegmenterOpt = "unet",
     segmenter_checkpoint: Annotated[Path | None, typer.Option(help="F_sem checkpoint (unet: caesar seg train)")] = None,
     cache_root: Annotated[
         Path | None, typer.Option(help="scan cache of F_sem and saliency, shared by labeling and SPD (OUT/cache)")
     ] = None,
-    small: Annotated[bool, typer.Option(help="the narrow FCGF (16/32/64/96) for CPU runs")] = True,
+    small: SmallOpt = False,
     shard_size: Annotated[
-        int, typer.Option(min=1, help="pairs per labeling shard, one SATR batch (a job's default; see README)")
+        int,
+        typer.Option(
+            min=1, help="pairs per labeling shard: one Ray task and one SATR batch (more pairs, fewer EM passes each)"
+        ),
     ] = 8,
     workers: Annotated[int | None, typer.Option(min=1, help="labeler actors (default: one per CPU)")] = None,
     max_pairs_per_epoch: Annotated[int | None, typer.Option(min=1, help="cap the labeled pairs of an epoch")] = None,
@@ -48,7 +62,7 @@ def train(
     token: Annotated[str | None, typer.Option(envvar="CAESAR_TOKEN", help="the service's bearer token")] = None,
     eval_pairs_per_bin: Annotated[int, typer.Option(min=1, help="test pairs per bin for the final evaluation")] = 5,
     max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations of the final evaluation")] = 1_000_000,
-    device: Annotated[str, typer.Option(help="torch device of the trainer and the labelers")] = "cpu",
+    device: DeviceOpt = "cpu",
     min_confidence: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="the trainer skips pairs whose label confidence is below this")
     ] = 0.0,
@@ -60,7 +74,8 @@ def train(
     overlap: Annotated[
         bool, typer.Option(help="label epoch e+1 with epoch e's teacher while the student trains epoch e")
     ] = False,
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: SeedOpt = 0,
+    folder: dict[str, Any] | None = None,
 ) -> None:
     """Train a student FCGF without poses: teacher labels -> store -> student -> EMA teacher, epoch by epoch."""
     from pydantic import ValidationError
@@ -70,7 +85,7 @@ def train(
     from pipeline.student.spd import SpdConfig
     from pipeline.student.trainer import StudentConfig
     from pipeline.supervised import AugmentConfig
-    from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
+    from schemas.jobs import ArchiveOptions, JobSpec, PairSelection, SegmenterSpec, TeacherSpec
 
     try:
         config = LoopConfig(
@@ -90,6 +105,7 @@ def train(
         spec = JobSpec(
             dataset=dataset,
             archive_root=_archive_root(root),
+            archive_options=ArchiveOptions.model_validate(folder or {}),
             pairs=PairSelection(protocol="train", split="train", max_pairs=max_pairs_per_epoch),
             teacher=TeacherSpec(version="set-per-epoch"),
             segmenter=SegmenterSpec(
@@ -103,7 +119,7 @@ def train(
             device=device,
         )
     except ValidationError as error:
-        raise typer.BadParameter(str(error)) from None
+        bad_input(error)
     records = run_training(spec, out, config, device, url, token, workers, ray_address)
     evaluate_run(spec, out, records, eval_pairs_per_bin, max_iterations, device, seed)
 
@@ -128,14 +144,14 @@ def run_training(
     try:
         labeler_config(spec.labeler, spec.labeler_options)
     except LabelerOptionsError as error:
-        raise typer.BadParameter(str(error), param_hint="--labeler/--labeler-option") from None
-    archive = open_archive_option(spec.dataset, spec.archive_root)
+        bad_input(error, "--labeler/--labeler-option")
+    archive = open_archive_option(spec.dataset, spec.archive_root, spec.archive_options.given())
     semantics = None
     if spec.segmenter is not None:
         try:
             semantics = make_segmenter(spec.segmenter.name, spec.segmenter.checkpoint, device)
         except (SegmenterError, ValueError, OSError) as error:
-            raise typer.BadParameter(str(error), param_hint="--segmenter/--segmenter-checkpoint") from None
+            bad_input(error, "--segmenter/--segmenter-checkpoint")
     if url is not None:
         from service.client import service_labeling
 
@@ -207,7 +223,7 @@ def evaluate_run(
     )
 
     typer.echo(format_epoch_table(records))
-    archive = open_archive(spec.dataset, spec.archive_root)
+    archive = open_archive(spec.dataset, spec.archive_root, **spec.archive_options.given())
     test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed)
     best = out / "checkpoints" / "best.pt"
     summaries: dict[str, RecallSummary] = {}
@@ -256,5 +272,5 @@ def _archive_root(root: str) -> str:
     if objstore.is_remote(root):
         return root
     if not Path(root).is_dir():
-        raise typer.BadParameter(f"{root}: no such folder", param_hint="--root")
+        bad_input(f"{root}: no such folder", "--root")
     return str(Path(root).resolve())

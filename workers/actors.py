@@ -82,7 +82,7 @@ class ShardLabeler:
     def archive(self) -> Archive:
         """The spec's archive, opened on the first shard when the driver passed none: a bucket that is away then
         fails that shard, which the driver retries, instead of the actor's start."""
-        return open_archive(self.spec.dataset, self.spec.archive_root)
+        return open_archive(self.spec.dataset, self.spec.archive_root, **self.spec.archive_options.given())
 
     @functools.cached_property
     def store(self) -> LabelStore:

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from schemas.jobs import SegmenterSpec
+from schemas.jobs import ArchiveOptions, SegmenterSpec
 
 ScanKey = tuple[str, int]  # (sequence, frame)
 Outcome = Literal["hit", "computed", "replaced", "failed"]
@@ -28,6 +28,7 @@ class CacheBuildSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     dataset: Literal["kitti", "nuscenes", "folder"] = "kitti"
     archive_root: str = Field(..., min_length=1)
+    archive_options: ArchiveOptions = Field(ArchiveOptions(), description="how a folder archive is read")
     cache_root: str = Field(..., min_length=1)
     segmenter: SegmenterSpec
     voxel_size: float = Field(0.3, gt=0, description="the labeler's (teacher's) voxel edge in metres")
@@ -95,7 +96,7 @@ class CacheBuilder:
         seg = spec.segmenter
         device = "cuda" if spec.device.startswith("cuda") else "cpu"  # Ray maps the actor's GPU to 0
         segmenter = make_segmenter(seg.name, checkpoint=seg.checkpoint, device=device, **seg.options)
-        self.archive = open_archive(spec.dataset, spec.archive_root)
+        self.archive = open_archive(spec.dataset, spec.archive_root, **spec.archive_options.given())
         self.cache = ScanCache(
             spec.cache_root,
             segmenter,

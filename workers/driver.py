@@ -184,7 +184,7 @@ class _JobRun:
         """Plan the shards, claim the epoch, and find what earlier runs of the job committed."""
         spec = self.spec
         labeler_config(spec.labeler, spec.labeler_options)  # bad options fail here, before any actor starts
-        self.archive = open_archive(spec.dataset, spec.archive_root)
+        self.archive = open_archive(spec.dataset, spec.archive_root, **spec.archive_options.given())
         self.plan = plan = plan_job(spec, self.archive)  # builds the index of every sequence once, for the job
         if spec.cache is not None:
             check_writable(spec.cache)  # an unusable cache root fails the job here, naming the root

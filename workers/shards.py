@@ -13,7 +13,7 @@ import json
 from dataclasses import dataclass
 
 from pipeline.archives import Archive, open_archive
-from pipeline.pairs import pairs_of_archive
+from pipeline.pairs import PairSelectionError, attach_ground_truth, check_listed_pairs, pairs_of_archive
 from schemas.jobs import JobSpec
 from schemas.scan import ScanPair
 
@@ -40,31 +40,49 @@ class JobPlan:
 
 
 def select_pairs(spec: JobSpec, archive: Archive) -> list[ScanPair]:
-    """The job's pairs in a deterministic order: sequences sorted, each in ``pairs_of_archive`` order.
+    """The job's pairs in a deterministic order: a listed selection in its order, else sequences sorted, each in
+    ``pairs_of_archive`` order.
 
-    Pairs repeated by the protocol (the same frames in two distance bins) are kept once, the first time.
+    Pairs repeated by the protocol or the list (the same frames in two distance bins) are kept once, the first
+    time. Raises PairSelectionError naming what was searched when the selection gives no pairs.
     """
     selection = spec.pairs
+    if selection.listed:
+        listed = [ScanPair(p.sequence, p.source, p.target) for p in selection.listed]
+        check_listed_pairs(archive, listed, "pairs.listed")
+        return _first_pairs(attach_ground_truth(archive, listed), selection.max_pairs)
     if selection.sequences:
         present = set(archive.sequences())
         missing = [s for s in selection.sequences if s not in present]
         if missing:
-            raise ValueError(f"sequences {missing} are not in the archive; present: {sorted(present)}")
+            raise PairSelectionError(f"sequences {missing} are not in the archive; present: {sorted(present)}")
         sequences = sorted(selection.sequences)
     else:
         sequences = sorted(archive.sequences(selection.split if archive.has_splits else None))
     if not sequences:
-        raise ValueError(f"no sequences to label in {spec.archive_root} (split {selection.split!r})")
-    pairs = pairs_of_archive(archive, sequences, selection.protocol, selection.seed, selection.i_max)
+        raise PairSelectionError(f"no sequences to label in {spec.archive_root} (split {selection.split!r})")
+    pairs = pairs_of_archive(
+        archive, sequences, selection.protocol, selection.seed, selection.i_max, stride=selection.stride
+    )
+    chosen = _first_pairs(pairs, selection.max_pairs)
+    if not chosen:
+        searched = selection.model_dump(exclude={"listed", "max_pairs"})
+        raise PairSelectionError(
+            f"no pairs in {spec.archive_root}: {selection.protocol} pairs of sequences {', '.join(sequences)} "
+            f"(selection {searched}; frames per sequence: "
+            + ", ".join(f"{s} {len(archive.index(s).frames)}" for s in sequences)
+            + ")"
+        )
+    return chosen
+
+
+def _first_pairs(pairs: list[ScanPair], max_pairs: int | None) -> list[ScanPair]:
+    """Each pair id once (the first time), at most ``max_pairs`` of them."""
     unique: dict[str, ScanPair] = {}
     for pair in pairs:
         unique.setdefault(pair.pair_id, pair)
     chosen = list(unique.values())
-    if selection.max_pairs is not None:
-        chosen = chosen[: selection.max_pairs]
-    if not chosen:
-        raise ValueError(f"the pair selection {selection.model_dump()} gives no pairs in {spec.archive_root}")
-    return chosen
+    return chosen if max_pairs is None else chosen[:max_pairs]
 
 
 def plan_shards(pairs: list[ScanPair] | tuple[ScanPair, ...], shard_size: int) -> tuple[Shard, ...]:
@@ -87,12 +105,15 @@ def plan_fingerprint(spec: JobSpec, pairs: list[ScanPair] | tuple[ScanPair, ...]
         "labeler": spec.labeler,
         "labeler_options": spec.labeler_options,
     }
+    if spec.archive_options.given():  # how scans are read changes the rows (absent: as plans were hashed before)
+        content["archive_options"] = spec.archive_options.given()
     canonical = json.dumps(content, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.blake2b(canonical.encode(), digest_size=16).hexdigest()
 
 
 def plan_job(spec: JobSpec, archive: Archive | None = None) -> JobPlan:
     """Open the archive (unless given), select the pairs and cut them into shards."""
-    archive = archive if archive is not None else open_archive(spec.dataset, spec.archive_root)
+    if archive is None:
+        archive = open_archive(spec.dataset, spec.archive_root, **spec.archive_options.given())
     pairs = tuple(select_pairs(spec, archive))
     return JobPlan(spec, pairs, plan_shards(pairs, spec.shard_size), plan_fingerprint(spec, pairs))

@@ -362,17 +362,32 @@ def _parse_floats(text: str, path: str | Path) -> np.ndarray:
 # --- poses, timestamps, calibration -------------------------------------------------------------------
 
 
-def _numeric_rows(path: str | Path, n_columns: int) -> np.ndarray:
-    """Whitespace-separated numbers, ``n_columns`` per non-blank, non-# line -> (N, n_columns) float64."""
-    rows = []
+def _numeric_rows(path: str | Path, n_columns: int, hints: dict[int, str] | None = None) -> np.ndarray:
+    """Whitespace-separated numbers, ``n_columns`` per non-blank, non-# line -> (N, n_columns) float64.
+
+    ``hints``: for a line of another count of numbers, what that count suggests (said after the error).
+    """
+    rows, _ = _numbered_rows(path, n_columns, hints)
+    return rows
+
+
+def _numbered_rows(
+    path: str | Path, n_columns: int, hints: dict[int, str] | None = None
+) -> tuple[np.ndarray, list[int]]:
+    """``_numeric_rows`` and the 1-based file line of each row."""
+    rows, line_numbers = [], []
     for line_no, line in enumerate(read_text(path).splitlines(), start=1):
         words = line.split()
         if not words or words[0].startswith("#"):
             continue
         if len(words) != n_columns:
-            raise ArchiveError(f"{path}: line {line_no} has {len(words)} numbers, expected {n_columns}")
+            hint = (hints or {}).get(len(words))
+            raise ArchiveError(
+                f"{path}: line {line_no} has {len(words)} numbers, expected {n_columns}" + (f"; {hint}" if hint else "")
+            )
         rows.append(_parse_floats(line, f"{path}: line {line_no}"))
-    return np.array(rows, dtype=np.float64).reshape(-1, n_columns)
+        line_numbers.append(line_no)
+    return np.array(rows, dtype=np.float64).reshape(-1, n_columns), line_numbers
 
 
 def pose_matrices(rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
@@ -395,15 +410,35 @@ def rotations_from_quaternions(q_wxyz: np.ndarray, path: str | Path) -> np.ndarr
     return Rotation.from_quat(q_wxyz, scalar_first=True).as_matrix()
 
 
+TUM_HINT = "a TUM trajectory has 8 (timestamp tx ty tz qx qy qz qw): read it with poses_format tum (--poses-format tum)"
+KITTI_HINT = "a KITTI pose line has 12 (row-major 3x4): read it with poses_format kitti (--poses-format kitti)"
+
+
 def read_kitti_poses(path: str | Path) -> np.ndarray:
-    """KITTI pose file: one row-major 3x4 matrix (12 numbers) per line -> (N, 4, 4) float64."""
-    rows = _numeric_rows(path, 12).reshape(-1, 3, 4)
-    return pose_matrices(rows[:, :, :3], rows[:, :, 3])
+    """KITTI pose file: one row-major 3x4 matrix (12 numbers) per line -> (N, 4, 4) float64.
+
+    A row whose 3x3 part is not a rotation (R R^T off I by more than 1e-3, or a reflection) is refused,
+    naming its line.
+    """
+    rows, line_numbers = _numbered_rows(path, 12, {8: TUM_HINT})
+    matrices = rows.reshape(-1, 3, 4)
+    R = matrices[:, :, :3]
+    deviation = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).reshape(len(R), 9).max(axis=1, initial=0.0)
+    determinant = np.linalg.det(R) if len(R) else np.zeros(0)
+    bad = np.flatnonzero(~(deviation <= RIGID_TOLERANCE) | (determinant < 0))  # NaN deviations are bad too
+    if len(bad):
+        k = int(bad[0])
+        raise ArchiveError(
+            f"{path}: line {line_numbers[k]} is not a rigid transform (R R^T deviates from I by "
+            f"{deviation[k]:.3g}, det R {determinant[k]:.3g}); a pose line is T_world_lidar, rotation then "
+            "translation per row"
+        )
+    return pose_matrices(R, matrices[:, :, 3])
 
 
 def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM trajectory: ``timestamp tx ty tz qx qy qz qw`` per line -> timestamps (N,) float64, (N, 4, 4)."""
-    rows = _numeric_rows(path, 8)
+    rows = _numeric_rows(path, 8, {12: KITTI_HINT})
     q_wxyz = rows[:, [7, 4, 5, 6]]
     return rows[:, 0], pose_matrices(rotations_from_quaternions(q_wxyz, path), rows[:, 1:4])
 

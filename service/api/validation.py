@@ -33,6 +33,7 @@ def validate_spec(spec: JobSpec, settings: Settings) -> JobSpec:
         archive_root = _resolve(settings.data_roots, spec.archive_root, "archive_root", must_exist=True)
         if not archive_root.is_dir():
             raise SpecError("archive_root", f"archive_root {spec.archive_root!r} is not a folder")
+    spec = _check_poses(spec, settings)
     _check_archive(spec, archive_root)
     model_roots = settings.data_roots + settings.store_roots
     teacher = spec.teacher
@@ -95,12 +96,37 @@ def _check_labeler(spec: JobSpec) -> None:
         raise SpecError("labeler" if spec.labeler not in LABELERS else "labeler_options", str(error)) from None
 
 
+def _check_poses(spec: JobSpec, settings: Settings) -> JobSpec:
+    """A folder archive's pose file: an absolute one under the data roots, a relative one inside its folder."""
+    poses = spec.archive_options.poses
+    if poses is None:
+        return spec
+    if objstore.is_remote(poses):
+        _bucket_uri(settings.data_buckets, poses, "archive_options.poses")
+        return spec
+    if Path(poses).is_absolute():
+        path = _resolve(settings.data_roots, poses, "archive_options.poses", must_exist=True)
+        options = spec.archive_options.model_copy(update={"poses": str(path)})
+        return spec.model_copy(update={"archive_options": options})
+    if ".." in Path(poses).parts:
+        raise SpecError("archive_options.poses", f"archive_options.poses {poses!r} leaves the sequence folder")
+    return spec
+
+
 def _check_archive(spec: JobSpec, root: Path | str) -> None:
     from pipeline.archives import ArchiveError, open_archive
+    from pipeline.pairs import PairSelectionError, check_listed_pairs
+    from schemas.scan import ScanPair
 
     try:
-        archive = open_archive(spec.dataset, root)
-        if spec.pairs.sequences:
+        archive = open_archive(spec.dataset, root, **spec.archive_options.given())
+        if spec.pairs.listed:
+            listed = [ScanPair(p.sequence, p.source, p.target) for p in spec.pairs.listed]
+            try:
+                check_listed_pairs(archive, listed, "pairs.listed")
+            except PairSelectionError as error:
+                raise SpecError("pairs.listed", str(error)) from None
+        elif spec.pairs.sequences:
             known = set(archive.sequences(None))
             missing = [s for s in spec.pairs.sequences if s not in known]
             if missing:

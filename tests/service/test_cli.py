@@ -78,10 +78,11 @@ def test_a_bad_pair_list_names_the_column(koide_folder, tmp_path):
 
 
 def test_a_folder_archive_has_no_splits(koide_folder, tmp_path):
-    # no --pairs: the folder's one sequence; the 0.5 m pair is in no distance bin, so the report holds no pairs
-    out = tmp_path / "r.json"
-    assert invoke("eval", "--dataset", "folder", "--root", koide_folder, "--out", out).exit_code == 0
-    assert json.loads(out.read_text())["summary"]["n_pairs"] == 0
+    # no --pairs: the folder's one sequence; the 0.5 m pair is in no distance bin: bad input saying what was searched
+    result = runner.invoke(app, ["eval", "--dataset", "folder", "--root", str(koide_folder)])
+    assert result.exit_code == 2 and "no eval pairs (distance bins 5-50 m)" in result.output
+    assert "koide (2 frames)" in result.output and "--pairs" in result.output
+    assert not (tmp_path / "r.json").exists()
     result = runner.invoke(app, ["eval", "--dataset", "folder", "--root", str(koide_folder), "--split", "test"])
     assert result.exit_code == 2 and "no splits" in result.output
 
@@ -120,7 +121,7 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
 def test_label_pair_prints_the_stage_table_and_the_label_quality(synthetic_archive):
     result = invoke(
         "label-pair", "08/000000", "08/000004", "--root", synthetic_archive / "kitti", "--segmenter", "oracle",
-        "--option", "satr.max_iterations=1", "--option", "satr.steps_per_iteration=2",
+        "--small", "--option", "satr.max_iterations=1", "--option", "satr.steps_per_iteration=2",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     for expected in ("dcrm", "satr", "rls", "tIR", "AR_gt", "RRE", "confidence 0.", "(fit 0.", "margin"):

@@ -87,8 +87,11 @@ def test_ply_and_pcd_folders_give_identical_scans(shared_data: Path, tmp_path: P
     shutil.copy(koide / "fast_gicp/251371071.pcd", tmp_path / "pcd")
     archive = FolderArchive(tmp_path)  # subfolders are the sequences
     assert archive.sequences() == ["pcd", "ply"]
-    for frame, n_points in [(0, 69_088), (1, 69_792)]:
-        from_ply, from_pcd = archive.load("ply", frame), archive.load("pcd", frame)
+    pcd_frames = archive.index("pcd").frames.tolist()
+    assert pcd_frames == [251370668, 251371071]  # numeric stems are the frame ids; others number in name order
+    assert archive.index("ply").frames.tolist() == [0, 1]
+    for frame, pcd_frame, n_points in [(0, pcd_frames[0], 69_088), (1, pcd_frames[1], 69_792)]:
+        from_ply, from_pcd = archive.load("ply", frame), archive.load("pcd", pcd_frame)
         assert from_ply.num_points == from_pcd.num_points == n_points
         np.testing.assert_array_equal(from_ply.points, from_pcd.points)
         np.testing.assert_array_equal(from_ply.intensity, from_pcd.intensity)
@@ -128,7 +131,7 @@ def test_errors_and_options(tmp_path: Path) -> None:
     _write_bins(tmp_path / "b", 1)
     archive = FolderArchive(tmp_path)
     assert archive.sequences() == ["a", "b"]
-    with pytest.raises(ArchiveError, match=r"b: no frame 1; valid: 0\.\.0"):
+    with pytest.raises(ArchiveError, match=r"b: no frame 1; frame ids run 0\.\.0 \(1 scans, ids by name order\)"):
         archive.load("b", 1)
     with pytest.raises(ArchiveError, match="no sequence 'c'; valid: a, b"):
         archive.index("c")
@@ -150,4 +153,11 @@ def test_frames_follow_natural_name_order(tmp_path):
         np.full((5, 4), i, dtype=np.float32).tofile(tmp_path / f"{i}.bin")
     archive = FolderArchive(tmp_path)
     (sequence,) = archive.sequences()
-    assert [archive.load(sequence, k).points[0, 0] for k in range(3)] == [1.0, 9.0, 10.0]
+    assert archive.index(sequence).frames.tolist() == [1, 9, 10]  # the stems' numbers
+    assert [archive.load(sequence, k).points[0, 0] for k in (1, 9, 10)] == [1.0, 9.0, 10.0]
+    by_index = FolderArchive(tmp_path, frame_ids="index")  # how such folders were numbered before
+    assert [by_index.load(sequence, k).points[0, 0] for k in range(3)] == [1.0, 9.0, 10.0]
+    np.full((5, 4), 3, dtype=np.float32).tofile(tmp_path / "scan_3.bin")  # one stem that is no number
+    mixed = FolderArchive(tmp_path)
+    assert mixed.index(sequence).frames.tolist() == [0, 1, 2, 3]  # natural name order: 1, 9, 10, scan_3
+    assert mixed.load(sequence, 3).points[0, 0] == 3.0
