@@ -83,19 +83,24 @@ def training_pairs(
     rng: np.random.Generator,
     start_every: int = EYOC_START_STRIDE,
     max_distance_m: float | None = None,
+    intervals_count_scans: bool = False,
 ) -> list[ScanPair]:
     """Training pairs: a start frame every ``start_every`` frames, target = start + I with I ~ U{1..i_max}.
 
-    I counts frame numbers (0.1 s on KITTI, one 2 Hz key frame on nuScenes). Pairs whose target frame is
-    not on disk are skipped (partial downloads); pairs farther apart than ``max_distance_m`` are dropped
-    (100 m on nuScenes).
+    I counts frame numbers (0.1 s on KITTI, one 2 Hz key frame on nuScenes), or with ``intervals_count_scans``
+    the scans on disk (folder archives, whose frame ids may be any numbers). Pairs whose target frame is not
+    on disk are skipped (partial downloads); pairs farther apart than ``max_distance_m`` are dropped (100 m on
+    nuScenes).
     """
     if i_max < 1:
         raise ValueError(f"i_max must be >= 1, got {i_max}")
-    present = set(index.frames.tolist())
+    frames = index.frames.tolist()
+    present = set(frames)
     pairs = []
-    for source in index.frames[::start_every].tolist():
-        target = source + int(rng.integers(1, i_max + 1))
+    for k in range(0, len(frames), start_every):
+        step = int(rng.integers(1, i_max + 1))
+        source = frames[k]
+        target = (frames[k + step] if k + step < len(frames) else -1) if intervals_count_scans else source + step
         if target not in present:
             continue
         pair = with_ground_truth(index, source, target)
@@ -200,7 +205,8 @@ def pairs_of_archive(
             pairs.extend(evaluation_pairs(index, seed=seed + k))
         elif protocol == "train":
             start_every = stride or archive.train_start_every
-            pairs.extend(training_pairs(index, i_max, rng, start_every, archive.train_max_distance_m))
+            by_scan = archive.train_intervals_count_scans
+            pairs.extend(training_pairs(index, i_max, rng, start_every, archive.train_max_distance_m, by_scan))
         else:
             raise ValueError(f"unknown pair protocol {protocol!r}; valid: eval, train")
     return pairs

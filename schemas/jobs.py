@@ -103,16 +103,32 @@ class ArchiveOptions(BaseModel):
 
 
 # The caesar labeler's rule in the JSON schema too (what OpenAPI clients and fuzzers read): segmenter required.
-_CAESAR_NEEDS_A_SEGMENTER: JsonDict = {
-    "if": {"properties": {"labeler": {"const": "caesar"}}},
-    "then": {"required": ["segmenter"], "properties": {"segmenter": {"type": "object"}}},
+# ... and that only a folder archive takes archive options other than the defaults (an absent dataset is kitti).
+_ARCHIVE_DEFAULTS_ONLY: JsonDict = {
+    "poses": {"type": "null"},
+    "poses_format": {"type": "null"},
+    "bin_fields": {"const": 4},
+    "intensity_scale": {"type": "null"},
+    "frame_ids": {"const": "stem"},
+}
+_JOB_RULES: JsonDict = {
+    "allOf": [
+        {
+            "if": {"properties": {"labeler": {"const": "caesar"}}},
+            "then": {"required": ["segmenter"], "properties": {"segmenter": {"type": "object"}}},
+        },
+        {
+            "if": {"not": {"required": ["dataset"], "properties": {"dataset": {"const": "folder"}}}},
+            "then": {"properties": {"archive_options": {"properties": _ARCHIVE_DEFAULTS_ONLY}}},
+        },
+    ]
 }
 
 
 class JobSpec(BaseModel):
     """One labeling job: (archive, pairs, teacher, segmenter, labeler config, store, epoch)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=_CAESAR_NEEDS_A_SEGMENTER)
+    model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=_JOB_RULES)
     dataset: Literal["kitti", "nuscenes", "folder"] = "kitti"
     archive_root: str = Field(..., min_length=1, description="root of the archive (under a configured data root)")
     archive_options: ArchiveOptions = Field(ArchiveOptions(), description="how a folder archive is read")

@@ -72,6 +72,9 @@ def label_pair(
     if seq_src != seq_tgt:
         bad_input("both scans must belong to one sequence", "SOURCE/TARGET")
     archive = open_archive_option(dataset, root, folder)
+    listed = [ScanPair(seq_src, frame_src, frame_tgt)]
+    with refused_as("SOURCE/TARGET", PairSelectionError):
+        check_listed_pairs(archive, listed, "SOURCE/TARGET")
     try:
         the_labeler = make_labeler(labeler, parse_options(option, "--option"))
     except LabelerOptionsError as error:
@@ -83,9 +86,6 @@ def label_pair(
         except (SegmenterError, ValueError, OSError) as error:
             bad_input(error, "--segmenter/--segmenter-checkpoint")
     model = build_teacher(str(teacher) if teacher else None, seed, small, device)
-    listed = [ScanPair(seq_src, frame_src, frame_tgt)]
-    with refused_as("SOURCE/TARGET", PairSelectionError):
-        check_listed_pairs(archive, listed, "SOURCE/TARGET")
     [pair] = attach_ground_truth(archive, listed)
     [row] = PairLabelingRunner(model, the_labeler, semantics, device).label(archive, [pair])
     labels = row.labels

@@ -333,8 +333,13 @@ def _label_locally(spec: JobSpec, workers: int | None) -> tuple[JobProgress, lis
     """Run the job on a local Ray: its final progress and the first failed rows."""
     import uuid
 
+    from pipeline.archives import ArchiveError, open_archive
+    from pipeline.pairs import PairSelectionError
     from workers import cluster, driver
+    from workers.shards import select_pairs
 
+    with refused_as("--archive-root/--pairs", ArchiveError, PairSelectionError):  # before Ray starts
+        select_pairs(spec, open_archive(spec.dataset, spec.archive_root, **spec.archive_options.given()))
     cpus = os.environ.get("CAESAR_RAY_NUM_CPUS")
     cluster.connect("local", num_cpus=int(cpus) if cpus else None)
     job_id = f"local-{spec.spec_hash()[:8]}-{uuid.uuid4().hex[:6]}"

@@ -166,6 +166,7 @@ class RecordingArchive:
         self.root = inner.root
         self.has_splits = inner.has_splits
         self.train_start_every = inner.train_start_every
+        self.train_intervals_count_scans = inner.train_intervals_count_scans
         self.train_max_distance_m = inner.train_max_distance_m
         self.points: dict[tuple[str, int], np.ndarray] = {}
 

@@ -20,6 +20,7 @@ class Archive(Protocol):
     root: str  # an absolute local path or a bucket URI (s3://bucket/prefix)
     has_splits: bool  # whether sequences(split) knows train / val / test
     train_start_every: int  # training pairs start every this many frames (KITTI 11, nuScenes 8)
+    train_intervals_count_scans: bool  # a training interval counts scans on disk (folders), not frame numbers
     train_max_distance_m: float | None  # training pairs farther apart are dropped (nuScenes 100 m)
 
     def sequences(self, split: str | None = None) -> list[str]:

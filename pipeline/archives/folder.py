@@ -52,6 +52,7 @@ class FolderArchive:
 
     has_splits = False
     train_start_every = 11
+    train_intervals_count_scans = True  # I counts scans on disk: a folder's frame ids may be any numbers
     train_max_distance_m: float | None = None
 
     def __init__(

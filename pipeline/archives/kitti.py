@@ -54,6 +54,7 @@ class KittiArchive:
 
     has_splits = True
     train_start_every = 11
+    train_intervals_count_scans = False
     train_max_distance_m: float | None = None
 
     def __init__(self, root: str | Path, *, labels: bool = True) -> None:

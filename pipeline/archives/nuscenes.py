@@ -59,6 +59,7 @@ class NuScenesArchive:
 
     has_splits = True
     train_start_every = 8
+    train_intervals_count_scans = False
     train_max_distance_m: float | None = 100.0
 
     def __init__(self, root: str | Path, *, version: str | None = None, split_file: str | Path | None = None) -> None:

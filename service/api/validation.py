@@ -133,6 +133,13 @@ def _check_archive(spec: JobSpec, root: Path | str) -> None:
                 raise SpecError("pairs.sequences", f"unknown sequences {missing}; the archive has {sorted(known)}")
         elif not archive.sequences(spec.pairs.split):
             raise SpecError("pairs.split", f"the archive has no sequences of split {spec.pairs.split!r}")
+        if spec.dataset == "folder":  # read the pose files now: a bad one is the request's fault
+            field = "archive_options.poses" if spec.archive_options.poses else "archive_root"
+            try:
+                for sequence in archive.sequences():
+                    archive.index(sequence)
+            except ArchiveError as error:
+                raise SpecError(field, f"{field}: {error}") from None
     except (ArchiveError, OSError, objstore.ObjectStoreUnavailableError) as error:
         raise SpecError("archive_root", f"cannot open {spec.dataset} archive {spec.archive_root!r}: {error}") from None
     except ValueError as error:  # an unknown split name

@@ -265,6 +265,12 @@ BAD_SPECS: list[tuple[str, dict[str, Any], str]] = [
     ("bad teacher version", {"teacher": {"version": "../x"}}, "version"),
     ("unknown field", {"colour": "red"}, "colour"),
     ("bad device", {"device": "tpu"}, "device"),
+    ("listed frame absent", {"pairs": {"listed": [{"sequence": "08", "source": 0, "target": 999}]}}, "listed"),
+    ("listed sequence absent", {"pairs": {"listed": [{"sequence": "99", "source": 0, "target": 1}]}}, "listed"),
+    ("listed negative frame", {"pairs": {"listed": [{"sequence": "08", "source": -1, "target": 1}]}}, "source"),
+    ("folder options on kitti", {"archive_options": {"poses_format": "tum"}}, "archive_options"),
+    ("unknown pose format", {"archive_options": {"poses_format": "g2o"}}, "poses_format"),
+    ("stride zero", {"pairs": {"stride": 0}}, "stride"),
 ]
 
 

@@ -30,10 +30,11 @@ SEED = 20261214
 
 # A job spec is well formed by the schema and still refused (422) when it names something this server does not
 # hold: a path (archive, store, scan cache, checkpoint) outside its roots or missing under them, a split or
-# sequence the archive lacks, a shard size above the server's limit, labeler options the labeler's config does
-# not have. The schema cannot know the server's files, just as it cannot know which job ids exist (a 404
-# positive_data_acceptance accepts), so POST /jobs may answer a schema-valid body with 422 -- but only naming one
-# of these fields, which `refusals_name_server_state` below checks on every such answer.
+# sequence the archive lacks (or a listed pair's frame), a folder archive's pose file it lacks, a shard size
+# above the server's limit, labeler options the labeler's config does not have. The schema cannot know the
+# server's files, just as it cannot know which job ids exist (a 404 positive_data_acceptance accepts), so POST
+# /jobs may answer a schema-valid body with 422 -- but only naming one of these fields, which
+# `refusals_name_server_state` below checks on every such answer.
 SERVER_STATE_FIELDS = frozenset(
     {
         ("archive_root",),
@@ -43,6 +44,8 @@ SERVER_STATE_FIELDS = frozenset(
         ("segmenter", "checkpoint"),
         ("pairs", "split"),
         ("pairs", "sequences"),
+        ("pairs", "listed"),
+        ("archive_options", "poses"),
         ("shard_size",),
         ("labeler_options",),
     }
