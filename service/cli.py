@@ -206,12 +206,12 @@ def train_supervised(
     out: Annotated[Path, typer.Option(help="run folder: checkpoints, metrics.csv, tensorboard/")] = Path(
         "runs/fcgf_supervised"
     ),
-    epochs: Annotated[int, typer.Option(min=1)] = 10,
+    epochs: Annotated[int, typer.Option(min=1, help="training epochs (a resumed run continues up to this)")] = 10,
     small: SmallOpt = False,
     progressive: Annotated[bool, typer.Option(help="FCGF+C: I_max grows from 1 to --i-end over the epochs")] = False,
     i_end: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 11,
-    batch_size: Annotated[int, typer.Option(min=1)] = 2,
-    lr: Annotated[float, typer.Option(min=0.0)] = 0.1,
+    batch_size: Annotated[int, typer.Option(min=1, help="pairs per training step")] = 2,
+    lr: Annotated[float, typer.Option(min=0.0, help="SGD learning rate at the first epoch")] = 0.1,
     max_pairs_per_epoch: Annotated[int | None, typer.Option(min=1, help="cap the pairs of an epoch")] = None,
     val_pairs_per_bin: Annotated[int, typer.Option(min=1, help="validation pairs per distance bin")] = 4,
     max_yaw_deg: Annotated[

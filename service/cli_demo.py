@@ -109,7 +109,7 @@ def demo(
     max_iterations: Annotated[
         int, typer.Option(min=1, help="RANSAC iterations (the protocol's: 4,000,000; 200k fits the demo's budget)")
     ] = 200_000,
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: Annotated[int, typer.Option(help="seed of the synthetic world, the segmenter and the student")] = 0,
 ) -> None:
     """The main job end to end: synthetic archive, segmenter, service, unsupervised loop, evaluation, plots."""
     from pipeline.archives import open_archive

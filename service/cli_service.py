@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
 
 def serve(
     host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port to listen on")] = 8000,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
 ) -> None:
     """Run the REST service (one process: it owns the job table and drives the jobs; settings from CAESAR_*)."""
@@ -184,7 +184,7 @@ def jobs(
     url: UrlOpt = DEFAULT_URL,
     token: TokenOpt = None,
     state: Annotated[str | None, typer.Option(help="only jobs in this state")] = None,
-    limit: Annotated[int, typer.Option(min=1, max=1000)] = 50,
+    limit: Annotated[int, typer.Option(min=1, max=1000, help="list at most this many jobs")] = 50,
 ) -> None:
     """List the service's jobs, newest first."""
     params: dict[str, Any] = {"limit": limit} | ({"state": state} if state else {})

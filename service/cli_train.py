@@ -37,7 +37,7 @@ def train(
         "runs/caesar"
     ),
     dataset: DatasetOpt = "kitti",
-    epochs: Annotated[int, typer.Option(min=1)] = 4,
+    epochs: Annotated[int, typer.Option(min=1, help="teacher-student epochs (label, train, update the teacher)")] = 4,
     i_end: Annotated[int, typer.Option(min=1, help="I_max at the last epoch (progressive training)")] = 11,
     labeler: LabelerOpt = "caesar",
     labeler_option: Annotated[
