@@ -112,16 +112,14 @@ _ARCHIVE_DEFAULTS_ONLY: JsonDict = {
     "frame_ids": {"const": "stem"},
 }
 _JOB_RULES: JsonDict = {
+    "if": {"properties": {"labeler": {"const": "caesar"}}},
+    "then": {"required": ["segmenter"], "properties": {"segmenter": {"type": "object"}}},
     "allOf": [
-        {
-            "if": {"properties": {"labeler": {"const": "caesar"}}},
-            "then": {"required": ["segmenter"], "properties": {"segmenter": {"type": "object"}}},
-        },
         {
             "if": {"not": {"required": ["dataset"], "properties": {"dataset": {"const": "folder"}}}},
             "then": {"properties": {"archive_options": {"properties": _ARCHIVE_DEFAULTS_ONLY}}},
-        },
-    ]
+        }
+    ],
 }
 
 

@@ -27,7 +27,6 @@ from typer.core import TyperGroup
 if TYPE_CHECKING:
     from pipeline.archives.base import Archive
 
-EXIT_OK = 0
 EXIT_JOB_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_FAILED_ROWS = 3

@@ -252,11 +252,8 @@ def _spec(**fields: Any) -> JobSpec:
 
     from schemas.jobs import JobSpec
 
-    try:
+    with refused_as(None, ValidationError):  # one line: each field of the job spec with its problem
         return JobSpec.model_validate(fields)
-    except ValidationError as error:
-        names = ", ".join(".".join(str(p) for p in e["loc"]) for e in error.errors())
-        bad_input(f"invalid job ({names}): {error}")
 
 
 def _csv(value: str | None) -> tuple[str, ...]:

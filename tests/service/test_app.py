@@ -302,6 +302,10 @@ def test_the_caesar_labeler_needs_a_segmenter_in_the_schema_too(client: TestClie
     schema = client.get("/openapi.json").json()["components"]["schemas"]["JobSpec"]
     assert schema["if"] == {"properties": {"labeler": {"const": "caesar"}}}
     assert schema["then"]["required"] == ["segmenter"] and schema["then"]["properties"]["segmenter"]["type"] == "object"
+    [folder_rule] = schema["allOf"]  # archive options other than the defaults: folder archives only
+    assert folder_rule["then"]["properties"]["archive_options"]["properties"]["poses"] == {"type": "null"}
+    refused = client.post("/jobs", json=job_body(archive_options={"poses": "poses.tum"}))
+    assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "archive_options"]
 
 
 def test_paths_are_normalised_under_the_roots(client: TestClient, roots: dict[str, Path]) -> None:

@@ -133,6 +133,25 @@ def test_a_job_labels_every_pair_once_and_the_stats_count_them(client: httpx.Cli
     assert again.status_code == 200 and again.json()["id"] == job["id"]
 
 
+def test_a_listed_job_labels_exactly_its_pairs(client: httpx.Client, server: Server) -> None:
+    listed = [{"sequence": "08", "source": 40, "target": 43}, {"sequence": "08", "source": 3, "target": 5}]
+    body = job_body("e2e/listed", max_pairs=10, pairs={"listed": listed, "max_pairs": 10})
+    response = client.post("/jobs", json=body)
+    assert response.status_code == 201, response.text
+    job = wait_for(client, response.json()["id"], {"succeeded"})
+    assert job["pairs_total"] == 2
+    from workers.store import open_store
+
+    db = open_store(str(server.stores / "e2e" / "listed")).connect()
+    try:
+        rows = db.execute("SELECT sequence, source, target, distance_m > 0 FROM pairs ORDER BY source").fetchall()
+    finally:
+        db.close()
+    assert rows == [("08", 3, 5, True), ("08", 40, 43, True)]  # the listed pairs, with the archive's poses
+    absent = client.post("/jobs", json=job_body("e2e/absent", 1, pairs={"listed": [{**listed[0], "target": 999}]}))
+    assert absent.status_code == 422 and absent.json()["detail"][0]["loc"] == ["body", "pairs", "listed"]
+
+
 def test_two_jobs_into_two_stores_do_not_interfere(client: httpx.Client, server: Server) -> None:
     first = client.post("/jobs", json=job_body("e2e/b", max_pairs=4, teacher="tb")).json()["id"]
     second = client.post("/jobs", json=job_body("e2e/c", max_pairs=6, teacher="tc")).json()["id"]
