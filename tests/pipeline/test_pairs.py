@@ -84,6 +84,38 @@ def test_training_pairs_intervals_and_filters():
     assert all(p.target % 2 == 0 for p in training_pairs(partial, 5, np.random.default_rng(0)))
 
 
+def test_training_intervals_count_scans_where_ids_are_any_numbers():
+    ids = np.array([100, 250, 251, 900, 1000, 1003, 1004])  # a folder's stem numbers: gaps, timestamps
+    index = drive(0, frames=ids)
+    by_number = training_pairs(index, 1, np.random.default_rng(0), start_every=1)
+    assert [(p.source, p.target) for p in by_number] == [(250, 251), (1003, 1004)]  # only where ids are adjacent
+    by_scan = training_pairs(index, 1, np.random.default_rng(0), start_every=2, intervals_count_scans=True)
+    assert [(p.source, p.target) for p in by_scan] == [(100, 250), (251, 900), (1000, 1003)]  # the next scan
+    rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
+    plain = drive(60)  # ids 0..59: both ways give the same pairs from the same draws
+    assert [p.pair_id for p in training_pairs(plain, 4, rng_a)] == [
+        p.pair_id for p in training_pairs(plain, 4, rng_b, intervals_count_scans=True)
+    ]
+
+
+def test_listed_pairs_are_checked_against_the_archive(tmp_path):
+    from pipeline.archives import open_archive
+    from pipeline.pairs import PairSelectionError, check_listed_pairs
+    from schemas.scan import ScanPair
+
+    (tmp_path / "08").mkdir()
+    for stem in ("010", "012", "014"):
+        np.zeros((4, 4), np.float32).tofile(tmp_path / "08" / f"{stem}.bin")
+    archive = open_archive("folder", tmp_path)  # frame ids 10, 12, 14: the stems' numbers
+    check_listed_pairs(archive, [ScanPair("08", 12, 10)], "list.csv")
+    with pytest.raises(PairSelectionError, match=r"list.csv: pair 2 \(08/000001-000002\): no frame 1 in sequence 08"):
+        check_listed_pairs(archive, [ScanPair("08", 12, 10), ScanPair("08", 1, 2)], "list.csv")
+    with pytest.raises(PairSelectionError, match="no sequence '00'; valid: 08"):
+        check_listed_pairs(archive, [ScanPair("00", 1, 2)], "list.csv")
+    with pytest.raises(PairSelectionError, match="no pairs listed"):
+        check_listed_pairs(archive, [], "list.csv")
+
+
 def test_pair_csv_round_trip(tmp_path):
     pairs = evaluation_pairs(drive(120), seed=0)
     path = tmp_path / "pairs.csv"
