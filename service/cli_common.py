@@ -21,7 +21,7 @@ import typer
 from pydantic import ValidationError
 from typer._click import Context as ClickContext  # the click Typer ships (and raises its usage errors from)
 from typer._click import echo
-from typer._click.exceptions import ClickException, UsageError
+from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
 from typer.core import TyperGroup
 
 if TYPE_CHECKING:
@@ -71,6 +71,8 @@ class CaesarGroup(TyperGroup):
     def invoke(self, ctx: ClickContext) -> Any:
         try:
             return super().invoke(ctx)
+        except NoArgsIsHelpError:  # a group called without a command: its help, as Typer shows it
+            raise
         except UsageError as error:
             self._show_traceback(ctx, error)
             path = error.ctx.command_path if error.ctx is not None else ctx.command_path

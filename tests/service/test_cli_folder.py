@@ -183,6 +183,8 @@ def test_bad_input_is_one_line_with_exit_code_2(koide_pcd: Path, tmp_path: Path)
         assert code == 2 and message in output, (args, output)
         assert len(output.strip().splitlines()) == 1 and "Traceback" not in output, output
     assert not store.exists()  # refused before anything was written
+    code, output = caesar("store")  # a group without its command still shows its help
+    assert "Usage: caesar store [OPTIONS] COMMAND" in output and "stats" in output
 
 
 @pytest.mark.slow
