@@ -109,7 +109,7 @@ def demo(
     max_iterations: Annotated[
         int, typer.Option(min=1, help="RANSAC iterations (the protocol's: 4,000,000; 200k fits the demo's budget)")
     ] = 200_000,
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: Annotated[int, typer.Option(help="seed of the synthetic world, the segmenter and the student")] = 0,
 ) -> None:
     """The main job end to end: synthetic archive, segmenter, service, unsupervised loop, evaluation, plots."""
     from pipeline.archives import open_archive
@@ -120,7 +120,7 @@ def demo(
     from pipeline.supervised import AugmentConfig
     from pipeline.synth.archive import KITTI_DIR, SynthConfig, SynthSequence
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
-    from service.cli import _synthesize
+    from service.cli_synth import synthesize_archive
     from service.cli_train import evaluate_run, run_training
 
     stage = Stages(5)
@@ -134,7 +134,7 @@ def demo(
             SynthSequence(name="06", split="val", frames=val_frames),
             SynthSequence(name="08", split="test", frames=test_frames),
         )
-        _synthesize(out / "archive", SynthConfig(seed=seed, sequences=sequences, layouts=("kitti",)))
+        synthesize_archive(out / "archive", SynthConfig(seed=seed, sequences=sequences, layouts=("kitti",)))
     archive = open_archive("kitti", archive_root)
 
     seg_checkpoint = out / "segmenter" / "unet.pt"

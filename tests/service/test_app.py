@@ -265,6 +265,12 @@ BAD_SPECS: list[tuple[str, dict[str, Any], str]] = [
     ("bad teacher version", {"teacher": {"version": "../x"}}, "version"),
     ("unknown field", {"colour": "red"}, "colour"),
     ("bad device", {"device": "tpu"}, "device"),
+    ("listed frame absent", {"pairs": {"listed": [{"sequence": "08", "source": 0, "target": 999}]}}, "listed"),
+    ("listed sequence absent", {"pairs": {"listed": [{"sequence": "99", "source": 0, "target": 1}]}}, "listed"),
+    ("listed negative frame", {"pairs": {"listed": [{"sequence": "08", "source": -1, "target": 1}]}}, "source"),
+    ("folder options on kitti", {"archive_options": {"poses_format": "tum"}}, "archive_options"),
+    ("unknown pose format", {"archive_options": {"poses_format": "g2o"}}, "poses_format"),
+    ("stride zero", {"pairs": {"stride": 0}}, "stride"),
 ]
 
 
@@ -296,6 +302,10 @@ def test_the_caesar_labeler_needs_a_segmenter_in_the_schema_too(client: TestClie
     schema = client.get("/openapi.json").json()["components"]["schemas"]["JobSpec"]
     assert schema["if"] == {"properties": {"labeler": {"const": "caesar"}}}
     assert schema["then"]["required"] == ["segmenter"] and schema["then"]["properties"]["segmenter"]["type"] == "object"
+    [folder_rule] = schema["allOf"]  # archive options other than the defaults: folder archives only
+    assert folder_rule["then"]["properties"]["archive_options"]["properties"]["poses"] == {"type": "null"}
+    refused = client.post("/jobs", json=job_body(archive_options={"poses": "poses.tum"}))
+    assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "archive_options"]
 
 
 def test_paths_are_normalised_under_the_roots(client: TestClient, roots: dict[str, Path]) -> None:
