@@ -10,8 +10,9 @@ import json
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -19,8 +20,17 @@ from tqdm import tqdm
 
 from pipeline.archives.base import Archive, ArchiveError
 from pipeline.atomic import atomic_path
-from pipeline.metrics import DISTANCE_BINS, RecallSummary, is_success, pose_errors, summarize
-from pipeline.pairs import limit_per_bin
+from pipeline.metrics import (
+    DISTANCE_BINS,
+    RRE_MAX_DEG,
+    RTE_MAX_M,
+    RecallSummary,
+    bin_label,
+    is_success,
+    pose_errors,
+    summarize,
+)
+from pipeline.pairs import bin_index, limit_per_bin
 from pipeline.registration import (
     Estimator,
     FeatureExtractor,
@@ -47,6 +57,7 @@ class PairResult:
     n_inliers: int | None
     T_target_source: list[float] | None  # the estimate, 16 numbers row-major
     error: str | None = None  # why the pair could not be registered
+    bin: str | None = None  # the bin the pair counts in ("[5,10)"); None outside every bin
 
 
 @dataclass(frozen=True)
@@ -103,17 +114,18 @@ def evaluate_pairs(
     results: dict[int, PairResult] = {}
     # visit pairs by source frame so that scans shared by nearby pairs stay cached; report in input order
     order = sorted(range(len(pairs)), key=lambda k: (pairs[k].sequence, pairs[k].source, pairs[k].target))
+    members = [bin_index(pair, bins) for pair in pairs]
     for k in tqdm(order, desc="registering", unit="pair", disable=not progress):
-        results[k] = _register(cache, estimator, pairs[k], seed + k)
+        label = None if members[k] is None else bin_label(*bins[members[k]])
+        results[k] = replace(_register(cache, estimator, pairs[k], seed + k), bin=label)
     rows = tuple(results[k] for k in range(len(pairs)))
     scored = [
-        (r.distance_m, r.success, r.rre_deg, r.rte_m)
-        for r in rows
+        (r.distance_m, r.success, r.rre_deg, r.rte_m, members[k])
+        for k, r in enumerate(rows)
         if r.distance_m is not None and r.success is not None and r.rre_deg is not None and r.rte_m is not None
     ]
-    summary = summarize(
-        [s[0] for s in scored], [s[1] for s in scored], [s[2] for s in scored], [s[3] for s in scored], bins
-    )
+    columns = list(zip(*scored, strict=True)) if scored else [()] * 5
+    summary = summarize(*columns[:4], bins=bins, assigned=columns[4])
     return EvalReport(rows, summary, len(rows) - len(scored), config or {})
 
 
@@ -157,30 +169,40 @@ def write_report(report: EvalReport, path: str | Path) -> None:
 
 
 def format_recall_table(summary: RecallSummary, title: str = "") -> str:
-    """A plain-text table: RR per bin, mRR, mean RRE / RTE over successes."""
+    """A plain-text table: RR per bin, mRR, the mean RRE / RTE both ways, and the pairs outside every bin."""
 
     def pct(x: float | None) -> str:
         return "-" if x is None else f"{100 * x:5.1f}"
 
+    def num(x: float | None, digits: int) -> str:
+        return "-" if x is None else f"{x:.{digits}f}"
+
     head = " ".join(f"{b.label:>9}" for b in summary.per_bin)
     rows = " ".join(f"{pct(b.rr):>9}" for b in summary.per_bin)
     counts = " ".join(f"{b.n_pairs:>9}" for b in summary.per_bin)
-    rre = "-" if summary.mean_rre_deg is None else f"{summary.mean_rre_deg:.2f}"
-    rte = "-" if summary.mean_rte_m is None else f"{summary.mean_rte_m:.3f}"
     lines = [
         title,
         f"{'':>10} {'mRR':>6} {head}",
         f"{'RR %':>10} {pct(summary.mrr):>6} {rows}",
         f"{'pairs':>10} {summary.n_pairs:>6} {counts}",
-        f"mean RRE {rre} deg, mean RTE {rte} m over successful pairs",
+        f"mean RRE {num(summary.mean_rre_deg, 2)} deg, mean RTE {num(summary.mean_rte_m, 3)} m over successful pairs",
+        f"EYOC's mean RRE {num(summary.eyoc_mean_rre_deg, 2)} deg over pairs with RRE < {RRE_MAX_DEG:g} deg, "
+        f"mean RTE {num(summary.eyoc_mean_rte_m, 3)} m over pairs with RTE < {RTE_MAX_M:g} m",
     ]
+    if summary.n_off_bin:
+        lines.append(f"{summary.n_off_bin} pair(s) lie outside the bin they were sampled for and count in it (EYOC)")
+    if summary.n_outside_bins:
+        lines.append(f"{summary.n_outside_bins} pair(s) outside every bin, left out of RR, mRR and the means")
     return "\n".join(line for line in lines if line)
 
 
 class EvalConfig(BaseModel):
-    """What `caesar eval` runs: features, estimator, and how many pairs."""
+    """What `caesar eval` runs: how the pairs were chosen, features, estimator, and how many pairs."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+    sampler: Literal["eyoc", "dense", "list"] = Field(
+        "eyoc", description="how the pairs were chosen: EYOC's sampler, the dense one, or a given list"
+    )
     features: str = Field("fpfh", description="'fpfh' or the path of an FCGF checkpoint")
     estimator: str = Field("ransac", description="estimator name (pipeline.registration.ESTIMATORS)")
     fpfh: FpfhConfig = FpfhConfig()

@@ -113,13 +113,17 @@ class BinRecall:
 
 @dataclass(frozen=True)
 class RecallSummary:
-    n_pairs: int
-    rr: float | None  # success rate over all pairs
+    n_pairs: int  # pairs in a bin: those the recalls and the means are over
+    rr: float | None  # success rate over the pairs in a bin
     mrr: float | None  # mean of RR over the non-empty bins
     per_bin: tuple[BinRecall, ...]
     mean_rre_deg: float | None  # over successful pairs only
     mean_rte_m: float | None  # over successful pairs only
     empty_bins: tuple[str, ...]  # bins without pairs, left out of mRR
+    eyoc_mean_rre_deg: float | None = None  # EYOC's: over the pairs with RRE < 5 deg, successful or not
+    eyoc_mean_rte_m: float | None = None  # EYOC's: over the pairs with RTE < 2 m, successful or not
+    n_outside_bins: int = 0  # pairs in no bin, left out of every figure above
+    n_off_bin: int = 0  # pairs counted in the bin they were sampled for although their distance lies outside it
 
 
 def summarize(
@@ -128,30 +132,52 @@ def summarize(
     rre: Sequence[float],
     rte: Sequence[float],
     bins: Sequence[tuple[float, float]] = DISTANCE_BINS,
+    assigned: Sequence[int | None] | None = None,
 ) -> RecallSummary:
-    """RR per bin, mRR and mean errors over successes.
+    """RR per bin, mRR and the mean errors both ways, over the pairs that fall in a bin.
 
-    mRR averages the bins that hold pairs; an empty bin is listed in ``empty_bins`` rather than counted as 0.
+    A pair's bin is ``assigned[n]`` (an index into ``bins``, or None for no bin; EYOC's pairs count in the bin
+    they were sampled for) or, without ``assigned``, the bin holding its distance. Pairs in no bin are counted
+    in ``n_outside_bins`` and left out of every figure. mRR averages the bins that hold pairs; an empty bin is
+    listed in ``empty_bins`` rather than counted as 0. The means come both ways: over the successful pairs, and
+    as EYOC's test script averages them, RTE over the pairs with RTE < 2 m and RRE over those with RRE < 5 deg.
     """
     d = np.asarray(distances_m, dtype=np.float64)
-    ok = np.asarray(success, dtype=bool)
+    if assigned is None:
+        assigned = [next((k for k, (low, high) in enumerate(bins) if low <= x < high), None) for x in d]
+    member = np.array([-1 if k is None else k for k in assigned], dtype=np.int64)
+    binned = member >= 0
+    ok = np.asarray(success, dtype=bool)[binned]
+    rre_in = np.asarray(rre, dtype=np.float64)[binned]
+    rte_in = np.asarray(rte, dtype=np.float64)[binned]
+    member, d_in = member[binned], d[binned]
     per_bin = []
-    for low, high in bins:
-        in_bin = (d >= low) & (d < high)
+    off_bin = 0
+    for k, (low, high) in enumerate(bins):
+        in_bin = member == k
         n = int(in_bin.sum())
+        off_bin += int(np.sum(in_bin & ((d_in < low) | (d_in >= high))))
         per_bin.append(BinRecall(bin_label(low, high), n, float(ok[in_bin].mean()) if n else None))
     filled = [b.rr for b in per_bin if b.rr is not None]
-    rre_ok = np.asarray(rre, dtype=np.float64)[ok]
-    rte_ok = np.asarray(rte, dtype=np.float64)[ok]
+    near_rre = rre_in[rre_in < RRE_MAX_DEG]
+    near_rte = rte_in[rte_in < RTE_MAX_M]
     return RecallSummary(
         n_pairs=len(ok),
         rr=float(ok.mean()) if len(ok) else None,
         mrr=float(np.mean(filled)) if filled else None,
         per_bin=tuple(per_bin),
-        mean_rre_deg=float(rre_ok.mean()) if len(rre_ok) else None,
-        mean_rte_m=float(rte_ok.mean()) if len(rte_ok) else None,
+        mean_rre_deg=_mean(rre_in[ok]),
+        mean_rte_m=_mean(rte_in[ok]),
         empty_bins=tuple(b.label for b in per_bin if b.rr is None),
+        eyoc_mean_rre_deg=_mean(near_rre),
+        eyoc_mean_rte_m=_mean(near_rte),
+        n_outside_bins=int(np.sum(~binned)),
+        n_off_bin=off_bin,
     )
+
+
+def _mean(values: np.ndarray) -> float | None:
+    return float(values.mean()) if len(values) else None
 
 
 def inlier_ratio(

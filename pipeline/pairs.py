@@ -1,9 +1,12 @@
-"""Pair protocols: evaluation pairs by distance bin, progressive training pairs, and explicit pair lists."""
+"""Pair protocols: evaluation pairs by distance bin (EYOC's sampler and a dense one), progressive training pairs,
+and explicit pair lists."""
 
 from __future__ import annotations
 
 import csv
+import re
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TypeVar
 
@@ -11,12 +14,12 @@ import numpy as np
 
 from pipeline.archives.base import Archive
 from pipeline.geometry import relative_pose
-from pipeline.metrics import DISTANCE_BINS
+from pipeline.metrics import DISTANCE_BINS, bin_label
 from schemas.scan import ScanPair, SequenceIndex
 
 T = TypeVar("T")
 PAIR_CSV_REQUIRED = ("sequence", "source", "target")
-PAIR_CSV_COLUMNS = (*PAIR_CSV_REQUIRED, "distance_m", "overlap", "T_target_source")
+PAIR_CSV_COLUMNS = (*PAIR_CSV_REQUIRED, "distance_m", "overlap", "T_target_source", "sampled_bin")
 
 
 def with_ground_truth(index: SequenceIndex, source: int, target: int) -> ScanPair:
@@ -28,13 +31,67 @@ def with_ground_truth(index: SequenceIndex, source: int, target: int) -> ScanPai
     return ScanPair(index.sequence, source, target, relative_pose(T_world_target, T_world_source), distance)
 
 
-def evaluation_pairs(
+EVAL_SAMPLERS = ("eyoc", "dense")  # evaluation pair samplers, the protocol's first
+EYOC_JUMP = 11  # frames EYOC's walk moves on after keeping a pair
+
+
+def eyoc_evaluation_pairs(
+    indices: Sequence[SequenceIndex],
+    bins: Sequence[tuple[float, float]] = DISTANCE_BINS,
+    keep_every: int = 3,
+    seed: int = 0,
+) -> list[ScanPair]:
+    """EYOC's test pairs (its KITTI and nuScenes random-distance pair datasets) over drives in their order.
+
+    Per bin [low, high) and per drive, numpy's legacy generator is seeded with ``seed`` (EYOC: 0) and a walk
+    starts at the first frame: draw d ~ U[low, high), look at the next ``int(10 * high)`` frames (the start
+    included), take the first one farther than d from the start and step back one frame; when that frame is on
+    disk keep (start, it) and jump 11 frames, otherwise move one frame. The walk ends at the first frame number
+    not on disk. Of a bin's pairs over all drives in order, every ``keep_every``-th is kept. The kept pair's
+    distance is not checked: pairs below ``low`` (even a frame paired with itself) count in their bin, which
+    ``sampled_bin`` records. Pairs come ordered by bin, then drive, then start frame.
+    """
+    pairs: list[ScanPair] = []
+    for low, high in bins:
+        collected: list[ScanPair] = []
+        for index in indices:
+            collected.extend(_eyoc_walk(index, low, high, seed))
+        pairs.extend(collected[::keep_every])
+    return pairs
+
+
+def _eyoc_walk(index: SequenceIndex, low: float, high: float, seed: int) -> list[ScanPair]:
+    """One drive's pairs of one bin by EYOC's walk (before the every-third thinning)."""
+    rng = np.random.RandomState(seed)  # the legacy stream that np.random.seed(seed); np.random.rand() draws
+    frames, positions = index.frames, index.positions
+    row = {int(f): k for k, f in enumerate(frames)}
+    window = int(10 * high)
+    pairs = []
+    start = int(frames[0]) if len(frames) else 0
+    while start in row:
+        d = low + rng.rand() * (high - low)
+        k = row[start]
+        end = int(np.searchsorted(frames, start + window))  # rows of frame numbers start .. start + window - 1
+        beyond = np.flatnonzero(np.linalg.norm(positions[k:end] - positions[k], axis=1) > d)
+        if len(beyond) == 0:
+            start += 1
+            continue
+        target = int(frames[k + beyond[0]]) - 1
+        if target in row:
+            pairs.append(replace(with_ground_truth(index, start, target), sampled_bin=(low, high)))
+            start += EYOC_JUMP
+        else:
+            start += 1
+    return pairs
+
+
+def dense_evaluation_pairs(
     index: SequenceIndex,
     bins: Sequence[tuple[float, float]] = DISTANCE_BINS,
     keep_every: int = 3,
     seed: int = 0,
 ) -> list[ScanPair]:
-    """The EYOC / CAESAR evaluation pairs of one sequence.
+    """The dense evaluation pairs of one sequence, for archives too short for EYOC's walk.
 
     For each bin [low, high) and each start frame i: draw d ~ U[low, high), walk forward to the last frame
     j before the sensor first moves d or more away from frame i, and keep (i, j) if its distance lies in the
@@ -58,6 +115,15 @@ def evaluation_pairs(
                 collected.append(with_ground_truth(index, int(frames[i]), int(frames[j])))
         pairs.extend(collected[::keep_every])
     return pairs
+
+
+def bin_index(pair: ScanPair, bins: Sequence[tuple[float, float]] = DISTANCE_BINS) -> int | None:
+    """The bin a pair counts in: the one it was sampled for (EYOC's rule), else the one holding its distance."""
+    if pair.sampled_bin is not None:
+        return next((k for k, b in enumerate(bins) if tuple(b) == tuple(pair.sampled_bin)), None)
+    if pair.distance_m is None:
+        return None
+    return next((k for k, (low, high) in enumerate(bins) if low <= pair.distance_m < high), None)
 
 
 def i_max_schedule(epoch: int, num_epochs: int, i_end: int) -> int:
@@ -115,6 +181,7 @@ def write_pairs_csv(path: str | Path, pairs: Iterable[ScanPair]) -> None:
                     "" if p.distance_m is None else f"{p.distance_m:.4f}",
                     "" if p.overlap is None else f"{p.overlap:.4f}",
                     pose,
+                    "" if p.sampled_bin is None else bin_label(*p.sampled_bin),
                 ]
             )
 
@@ -153,16 +220,32 @@ def _pair_from_row(path: Path, line: int, row: dict[str, str]) -> ScanPair:
         if len(values) != 16:
             raise ValueError(f"{path}:{line}: T_target_source needs 16 numbers, got {len(values)}")
         pose = np.array([float(v) for v in values]).reshape(4, 4)
-    return ScanPair(row["sequence"].strip(), source, target, pose, distance, overlap)
+    sampled_bin = _sampled_bin(path, line, row["sampled_bin"]) if row.get("sampled_bin") else None
+    return ScanPair(row["sequence"].strip(), source, target, pose, distance, overlap, sampled_bin)
+
+
+def _sampled_bin(path: Path, line: int, text: str) -> tuple[float, float]:
+    """``[5,10)`` as written by ``bin_label`` -> (5.0, 10.0)."""
+    match = re.fullmatch(r"\s*\[([^,\]]+),([^,)]+)\)\s*", text)
+    try:
+        if match is None:
+            raise ValueError
+        low, high = float(match[1]), float(match[2])
+    except ValueError:
+        raise ValueError(f"{path}:{line}: column sampled_bin must look like [5,10), got {text!r}") from None
+    return low, high
 
 
 def limit_per_bin(
     pairs: Sequence[ScanPair], max_per_bin: int, bins: Sequence[tuple[float, float]] = DISTANCE_BINS
 ) -> list[ScanPair]:
-    """At most ``max_per_bin`` pairs of each distance bin, evenly spaced over the bin's list (quick runs)."""
-    kept: list[ScanPair] = []
-    for low, high in bins:
-        in_bin = [p for p in pairs if p.distance_m is not None and low <= p.distance_m < high]
+    """At most ``max_per_bin`` pairs of each bin (``bin_index``), evenly spaced over the bin's list (quick runs).
+
+    Pairs outside every bin are kept as they are, so that the evaluation counts them apart.
+    """
+    kept: list[ScanPair] = [p for p in pairs if bin_index(p, bins) is None]
+    for k in range(len(bins)):
+        in_bin = [p for p in pairs if bin_index(p, bins) == k]
         if len(in_bin) > max_per_bin:
             picks = np.linspace(0, len(in_bin) - 1, max_per_bin).round().astype(int)
             in_bin = [in_bin[i] for i in picks]
@@ -176,21 +259,28 @@ def pairs_of_archive(
     protocol: str = "eval",
     seed: int = 0,
     i_max: int = 1,
+    sampler: str = "eyoc",
 ) -> list[ScanPair]:
-    """Evaluation ("eval") or training ("train") pairs of the given sequences of an archive."""
+    """Evaluation ("eval", drawn by ``sampler``: "eyoc" or "dense") or training ("train") pairs of the sequences."""
+    if sampler not in EVAL_SAMPLERS:
+        raise ValueError(f"unknown evaluation sampler {sampler!r}; valid: {', '.join(EVAL_SAMPLERS)}")
     rng = np.random.default_rng(seed)
     pairs: list[ScanPair] = []
+    drives: list[SequenceIndex] = []  # EYOC's sampler walks every drive before it thins a bin's pairs
     for k, sequence in enumerate(sequences):
         index = archive.index(sequence)
         if protocol == "eval":
             if index.T_world_sensor is None:
                 raise ValueError(f"sequence {sequence} has no poses: evaluation pairs need them (give --pairs)")
-            pairs.extend(evaluation_pairs(index, seed=seed + k))
+            if sampler == "eyoc":
+                drives.append(index)
+            else:
+                pairs.extend(dense_evaluation_pairs(index, seed=seed + k))
         elif protocol == "train":
             pairs.extend(training_pairs(index, i_max, rng, archive.train_start_every, archive.train_max_distance_m))
         else:
             raise ValueError(f"unknown pair protocol {protocol!r}; valid: eval, train")
-    return pairs
+    return eyoc_evaluation_pairs(drives, seed=seed) if drives else pairs
 
 
 def attach_ground_truth(archive: Archive, pairs: Iterable[ScanPair]) -> list[ScanPair]:

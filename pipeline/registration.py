@@ -58,7 +58,13 @@ class FpfhConfig(BaseModel):
 
 
 class RansacConfig(BaseModel):
-    """Open3D feature-matching RANSAC with the EYOC / CAESAR protocol's parameters."""
+    """Open3D feature-matching RANSAC as EYOC's KITTI test script runs it.
+
+    EYOC passes ``RANSACConvergenceCriteria(4000000, 10000)``; Open3D reads the second number as the confidence
+    and clamps it to 1.0, at which the early stop never triggers: every one of the iterations runs. A confidence
+    below 1 stops once ``log(1 - confidence) / log(1 - w^ransac_n)`` iterations have run for the best inlier
+    ratio w so far, an option for quick runs that is not the protocol.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     n_points: int = Field(5000, ge=3, description="random keypoints kept per cloud before matching")
@@ -66,7 +72,9 @@ class RansacConfig(BaseModel):
     ransac_n: int = Field(4, ge=3, description="correspondences per hypothesis")
     edge_length: float = Field(0.9, gt=0, le=1, description="edge-length checker similarity")
     max_iterations: int = Field(4_000_000, ge=1)
-    confidence: float = Field(0.999, gt=0, lt=1, description="early-stop confidence")
+    confidence: float = Field(
+        1.0, gt=0, le=1, description="early-stop confidence; 1.0 (the protocol's) runs every iteration"
+    )
     mutual_filter: bool = False
 
 

@@ -81,6 +81,7 @@ class ScanPair:
     T_target_source: np.ndarray | None = None  # (4, 4) float64 ground truth when poses exist
     distance_m: float | None = None  # distance between the two sensor positions
     overlap: float | None = None  # estimated fraction of source points seen by the target, in [0, 1]
+    sampled_bin: tuple[float, float] | None = None  # the distance bin [low, high) EYOC's sampler drew it for
 
     @property
     def pair_id(self) -> str:

@@ -6,10 +6,12 @@ Layout (any subset of frames may be present, as after a partial download)::
     ROOT/sequences/NN/labels/XXXXXX.label   optional SemanticKITTI labels
     ROOT/sequences/NN/calib.txt             Tr: T_cam0_velo (needed only when the sequence has poses)
     ROOT/sequences/NN/times.txt             optional, one timestamp per frame
-    ROOT/poses/NN.txt or ROOT/sequences/NN/poses.txt   optional camera-0 poses, line i = frame i
+    ROOT/sequences/NN/poses.txt or ROOT/poses/NN.txt   optional camera-0 poses, line i = frame i
 
-Poses are turned into LiDAR poses ``T_world_sensor = inv(Tr) @ P @ Tr``: the world is the LiDAR frame of the
-frame whose camera pose is the identity (frame 0 in KITTI's files).
+Where both pose files exist, ``pose_source`` picks one: "semantickitti" (``sequences/NN/poses.txt``, SemanticKITTI's
+SuMa poses, what EYOC reads; the default) or "kitti" (``poses/NN.txt``, KITTI odometry's ground truth); where only
+one exists, that one is read. Poses are turned into LiDAR poses ``T_world_sensor = inv(Tr) @ P @ Tr``: the world is
+the LiDAR frame of the frame whose camera pose is the identity (frame 0 in KITTI's files).
 
 ROOT may be a bucket URI (``s3://lidar/kitti``): each folder is listed once per archive (one paginated request
 per sequence's ``velodyne/`` and ``labels/``, not one per scan) and scans are then read by key.
@@ -43,22 +45,27 @@ SPLITS: dict[str, tuple[str, ...]] = {
     "test": ("08", "09", "10"),
 }
 BIN_FIELDS = 4  # x, y, z, reflectance
+POSE_SOURCES = ("semantickitti", "kitti")  # sequences/NN/poses.txt (EYOC's, the default), poses/NN.txt
 
 
 @register_archive("kitti")
 class KittiArchive:
     """A KITTI odometry or SemanticKITTI tree; sequences are the folder names under ``ROOT/sequences``.
 
-    Options: ``labels`` (default True) reads ``labels/XXXXXX.label`` when present, mapped to training ids.
+    Options: ``labels`` (default True) reads ``labels/XXXXXX.label`` when present, mapped to training ids;
+    ``pose_source`` ("semantickitti" or "kitti") is the pose file read where a sequence has both.
     """
 
     has_splits = True
     train_start_every = 11
     train_max_distance_m: float | None = None
 
-    def __init__(self, root: str | Path, *, labels: bool = True) -> None:
+    def __init__(self, root: str | Path, *, labels: bool = True, pose_source: str = "semantickitti") -> None:
+        if pose_source not in POSE_SOURCES:
+            raise ValueError(f"unknown pose source {pose_source!r}; valid: {', '.join(POSE_SOURCES)}")
         self.root = archive_root(root)
         self.labels = labels
+        self.pose_source = pose_source
         self._sequences_dir = objstore.join(self.root, "sequences")
         try:
             _, self._sequence_names = list_folder(self._sequences_dir)
@@ -133,11 +140,12 @@ class KittiArchive:
         return SequenceIndex(sequence, frames, T_world_sensor, timestamps)
 
     def _poses_path(self, sequence: str) -> str | None:
-        """KITTI's ``poses/NN.txt`` if present, else SemanticKITTI's ``sequences/NN/poses.txt``, else None."""
-        for folder, name in (
-            (objstore.join(self.root, "poses"), f"{sequence}.txt"),
-            (self._sequence_dir(sequence), "poses.txt"),
-        ):
+        """The ``pose_source``'s pose file if present, else the other one, else None."""
+        files = {
+            "semantickitti": (self._sequence_dir(sequence), "poses.txt"),
+            "kitti": (objstore.join(self.root, "poses"), f"{sequence}.txt"),
+        }
+        for folder, name in sorted(files.values(), key=lambda f: f != files[self.pose_source]):
             if name in self._listing(folder)[0]:
                 return objstore.join(folder, name)
         return None

@@ -105,6 +105,25 @@ def test_semantickitti_poses_location(tmp_path: Path) -> None:
     assert KittiArchive(tmp_path).load("00", 1).timestamp_s == 0.1
 
 
+def test_pose_source_picks_the_file_where_both_exist(tmp_path: Path) -> None:
+    """SemanticKITTI's sequences/NN/poses.txt by default (EYOC reads it), KITTI's poses/NN.txt on request."""
+    seq_dir = _make_kitti(tmp_path, [0, 1, 2])  # poses/00.txt: P
+    moved = P.copy()
+    moved[:, 2, 3] += 5.0  # 5 m further along the camera's z: LiDAR x moves 5 m
+    (seq_dir / "poses.txt").write_text(_poses_text(moved))
+    semantic = KittiArchive(tmp_path).index("00").T_world_sensor
+    kitti = KittiArchive(tmp_path, pose_source="kitti").index("00").T_world_sensor
+    assert semantic is not None and kitti is not None
+    np.testing.assert_allclose(kitti, T_WORLD_LIDAR, atol=1e-12)
+    np.testing.assert_allclose(semantic[:, 0, 3] - kitti[:, 0, 3], 5.0, atol=1e-12)
+    (tmp_path / "poses" / "00.txt").unlink()  # only one file: read whichever exists
+    only = KittiArchive(tmp_path, pose_source="kitti").index("00").T_world_sensor
+    assert only is not None
+    np.testing.assert_allclose(only, semantic, atol=1e-12)
+    with pytest.raises(ValueError, match="unknown pose source 'suma'; valid: semantickitti, kitti"):
+        KittiArchive(tmp_path, pose_source="suma")
+
+
 def test_sequences_without_poses_still_load(tmp_path: Path) -> None:
     _make_kitti(tmp_path, [0, 1], seq="00")
     _make_kitti(tmp_path, [3], n_poses=None, calib=False, seq="11")
