@@ -65,6 +65,31 @@ def test_summarize_hand_computed():
     assert s.mean_rre_deg == pytest.approx(2.5) and s.mean_rte_m == pytest.approx(0.25)
 
 
+def test_summarize_means_both_ways_on_hand_made_pairs():
+    # (RRE deg, RTE m): a success, a success, a failure by rotation only, a failure by translation only, a miss
+    rre = [1.0, 3.0, 8.0, 2.0, 120.0]
+    rte = [0.2, 0.6, 0.4, 5.0, 30.0]
+    success = [True, True, False, False, False]
+    s = summarize([6, 7, 8, 9, 12], success, rre, rte)
+    assert s.mean_rre_deg == pytest.approx((1 + 3) / 2) and s.mean_rte_m == pytest.approx((0.2 + 0.6) / 2)
+    # EYOC's test script: RRE over the pairs with RRE < 5 deg, RTE over the pairs with RTE < 2 m, each on its own
+    assert s.eyoc_mean_rre_deg == pytest.approx((1 + 3 + 2) / 3)
+    assert s.eyoc_mean_rte_m == pytest.approx((0.2 + 0.6 + 0.4) / 3)
+
+
+def test_summarize_counts_pairs_outside_every_bin_apart():
+    # a 3 m and a 60 m pair in no bin, each with a perfect estimate: they must not lift RR or the means
+    s = summarize([3, 6, 7, 60], [True, True, False, True], [0.0, 2.0, 50.0, 0.0], [0.0, 1.0, 9.0, 0.0])
+    assert s.n_outside_bins == 2 and s.n_pairs == 2 and s.rr == pytest.approx(0.5)
+    assert s.mean_rre_deg == pytest.approx(2.0) and s.eyoc_mean_rre_deg == pytest.approx(2.0)
+    # EYOC's rule: a pair counts in the bin it was sampled for, its distance notwithstanding
+    s = summarize(
+        [3, 6, 7, 60], [True, True, False, True], [0.0, 2.0, 50.0, 0.0], [0.0, 1.0, 9.0, 0.0], assigned=[0, 0, 0, None]
+    )
+    assert s.per_bin[0].n_pairs == 3 and s.per_bin[0].rr == pytest.approx(2 / 3)
+    assert s.n_off_bin == 1 and s.n_outside_bins == 1
+
+
 def test_summarize_empty():
     s = summarize([], [], [], [])
     assert s.rr is None and s.mrr is None and s.mean_rre_deg is None and len(s.empty_bins) == 5

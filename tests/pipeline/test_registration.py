@@ -1,12 +1,15 @@
 """FPFH + RANSAC against known transforms: a real scan moved by random rigid transforms, and the real pair."""
 
+import re
+
 import numpy as np
 import pytest
 
 from pipeline.archives.formats import read_ply
 from pipeline.geometry import random_rigid, transform_points
 from pipeline.metrics import feature_match_recall, pose_errors
-from pipeline.registration import Fpfh, FpfhConfig, Ransac, RansacConfig, make_estimator, make_features
+from pipeline.o3d import open3d
+from pipeline.registration import Features, Fpfh, FpfhConfig, Ransac, RansacConfig, make_estimator, make_features
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +50,7 @@ def test_ransac_recovers_a_known_random_transform(koide_pair, seed):
 def test_ransac_on_the_real_hdl32e_pair(koide_pair):
     source, target, T_gt = koide_pair
     fpfh = make_features("fpfh", FpfhConfig())
-    result = make_estimator("ransac")(fpfh(source), fpfh(target), 0)
+    result = make_estimator("ransac", config=RansacConfig(max_iterations=400_000))(fpfh(source), fpfh(target), 0)
     rre, rte = pose_errors(result.T_target_source, T_gt)
     # small_gicp's own test accepts 2.5 deg / 0.2 m around this reference; RANSAC alone is coarser in t
     assert rre < 2.5 and rte < 0.3, (rre, rte)
@@ -59,6 +62,38 @@ def test_ransac_is_deterministic_given_a_seed(koide_pair):
     a, b = fpfh(source), fpfh(target)
     est = Ransac(RansacConfig(max_iterations=50_000))
     np.testing.assert_array_equal(est(a, b, 7).T_target_source, est(a, b, 7).T_target_source)
+
+
+def _validations(capfd: pytest.CaptureFixture[str], config: RansacConfig, source: Features) -> int:
+    """Hypotheses RANSAC validated, from Open3D's debug log ("RANSAC exits after N validations")."""
+    o3d = open3d()
+    level = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Debug)
+    try:
+        capfd.readouterr()
+        Ransac(config)(source, source, 0)
+        log = capfd.readouterr().out
+    finally:
+        o3d.utility.set_verbosity_level(level)
+    [count] = re.findall(r"RANSAC exits after (\d+) validations", log)
+    return int(count)
+
+
+def test_confidence_one_runs_every_iteration(capfd):
+    """EYOC's protocol: confidence 1.0, so the early stop never triggers and all max_iterations run.
+
+    Every hypothesis passes the checkers here (edge-length similarity ~0, a huge distance threshold) and each
+    match is right (a scan against itself, one-hot descriptors), so Open3D's count of validated hypotheses is
+    the count of iterations run: with confidence 0.999 the first perfect hypothesis ends RANSAC at once.
+    """
+    points = np.random.default_rng(0).uniform(-20, 20, size=(300, 3))
+    source = Features(points, np.eye(300, dtype=np.float32))
+    every = RansacConfig(n_points=300, distance_m=1e6, edge_length=1e-9, max_iterations=2500)
+    assert RansacConfig().confidence == 1.0
+    assert _validations(capfd, every, source) == 2500
+    assert _validations(capfd, every.model_copy(update={"confidence": 0.999}), source) < 50
+    with pytest.raises(ValueError, match="less than or equal to 1"):
+        RansacConfig(confidence=1.5)
 
 
 def test_unknown_names_list_the_valid_ones():
