@@ -11,7 +11,7 @@ from pipeline.metrics import DISTANCE_BINS
 from pipeline.pairs import attach_ground_truth, pairs_of_archive, read_pairs_csv, with_ground_truth
 from pipeline.registration import RansacConfig
 
-QUICK = EvalConfig(ransac=RansacConfig(max_iterations=50_000), max_pairs_per_bin=2)  # all 50k iterations
+QUICK = EvalConfig(ransac=RansacConfig(max_iterations=200_000), max_pairs_per_bin=2)  # all 200k iterations
 PAIR = EvalConfig(sampler="list", ransac=RansacConfig(max_iterations=400_000))  # all iterations, fewer of them
 
 
