@@ -212,6 +212,16 @@ class EvalConfig(BaseModel):
     seed: int = 0
 
 
+def protocol_line(config: EvalConfig) -> str:
+    """How the pairs were chosen and how RANSAC stops, for a table's title: every report names its sampler."""
+    pairs = {"eyoc": "EYOC's test pairs", "dense": "dense sampler's pairs", "list": "listed pairs"}[config.sampler]
+    if config.estimator != "ransac":
+        return pairs
+    ransac = config.ransac
+    stop = "every iteration" if ransac.confidence == 1.0 else f"early stop at confidence {ransac.confidence:g}"
+    return f"{pairs}, RANSAC {ransac.max_iterations:,} iterations ({stop})"
+
+
 def run_evaluation(
     archive: Archive,
     pairs: Sequence[ScanPair],

@@ -17,6 +17,7 @@ from service.cli_service import register as register_service_commands
 from service.cli_train import register as register_train_command
 
 if TYPE_CHECKING:
+    from pipeline.archives.base import Archive
     from pipeline.synth.archive import SynthConfig
 
 # rich_markup_mode=None: help texts print literally (rich would turn "00:train:300" into an emoji shortcode)
@@ -46,6 +47,16 @@ class Protocol(str, Enum):
     train = "train"
 
 
+class Sampler(str, Enum):
+    eyoc = "eyoc"
+    dense = "dense"
+
+
+class PoseSource(str, Enum):
+    semantickitti = "semantickitti"
+    kitti = "kitti"
+
+
 DatasetOpt = Annotated[Dataset, typer.Option(help="archive layout")]
 RootOpt = Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root folder")]
 SequencesOpt = Annotated[
@@ -56,6 +67,26 @@ SplitOpt = Annotated[
     typer.Option(help="split used when --sequences is not given: train, val or test (default: test; folder: all)"),
 ]
 SeedOpt = Annotated[int, typer.Option(help="random seed (pairs and estimator)")]
+SamplerOpt = Annotated[
+    Sampler,
+    typer.Option(help="evaluation pairs: eyoc (EYOC's test pairs, the protocol) or dense (short archives)"),
+]
+PoseSourceOpt = Annotated[
+    PoseSource | None,
+    typer.Option(
+        help="KITTI pose file where a sequence has both: semantickitti (sequences/NN/poses.txt, EYOC's; the "
+        "default) or kitti (poses/NN.txt)"
+    ),
+]
+
+
+def _open(dataset: Dataset, root: Path, pose_source: PoseSource | None) -> Archive:
+    """The archive of ``--dataset`` / ``--root``; ``--pose-source`` applies to KITTI archives only."""
+    if pose_source is None:
+        return open_archive_option(dataset.value, root)
+    if dataset is not Dataset.kitti:
+        raise typer.BadParameter(f"applies to --dataset kitti, not {dataset.value}", param_hint="--pose-source")
+    return open_archive_option(dataset.value, root, pose_source=pose_source.value)
 
 
 @app.command()
@@ -66,6 +97,8 @@ def pairs(
     sequences: SequencesOpt = None,
     split: SplitOpt = None,
     protocol: Annotated[Protocol, typer.Option(help="eval: distance bins; train: intervals 1..I_max")] = Protocol.eval,
+    sampler: SamplerOpt = Sampler.eyoc,
+    pose_source: PoseSourceOpt = None,
     i_max: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 1,
     overlap: Annotated[bool, typer.Option(help="also estimate each pair's overlap (reads both scans)")] = False,
     seed: SeedOpt = 0,
@@ -78,8 +111,9 @@ def pairs(
     from pipeline.geometry import overlap_ratio
     from pipeline.pairs import pairs_of_archive, write_pairs_csv
 
-    archive = open_archive_option(dataset.value, root)
-    found = pairs_of_archive(archive, select_sequences(archive, sequences, split, "test"), protocol.value, seed, i_max)
+    archive = _open(dataset, root, pose_source)
+    chosen = select_sequences(archive, sequences, split, "test")
+    found = pairs_of_archive(archive, chosen, protocol.value, seed, i_max, sampler.value)
     if overlap:
         found = [
             replace(
@@ -95,7 +129,8 @@ def pairs(
             for p in tqdm(found, desc="overlap", unit="pair")
         ]
     write_pairs_csv(out, found)
-    typer.echo(f"wrote {len(found)} pairs to {out}")
+    drawn = f" ({sampler.value} sampler)" if protocol is Protocol.eval else ""
+    typer.echo(f"wrote {len(found)} pairs{drawn} to {out}")
 
 
 @app.command("eval")
@@ -108,10 +143,16 @@ def evaluate(
     pairs_file: Annotated[
         Path | None, typer.Option("--pairs", exists=True, dir_okay=False, help="CSV with sequence,source,target")
     ] = None,
+    sampler: SamplerOpt = Sampler.eyoc,
+    pose_source: PoseSourceOpt = None,
     features: Annotated[str, typer.Option(help="fpfh, or the path of an FCGF checkpoint")] = "fpfh",
     voxel: Annotated[float, typer.Option(min=0.01, help="voxel size (m) of the features")] = 0.3,
     estimator: Annotated[str, typer.Option(help="estimator: ransac, sc2")] = "ransac",
-    max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations at most")] = 4_000_000,
+    max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations (EYOC's: 4,000,000)")] = 4_000_000,
+    confidence: Annotated[
+        float,
+        typer.Option(min=0.0, max=1.0, help="RANSAC's early-stop confidence; 1.0 (EYOC's) runs every iteration"),
+    ] = 1.0,
     max_pairs_per_bin: Annotated[int | None, typer.Option(min=1, help="evenly subsample each bin (quick runs)")] = None,
     device: Annotated[str, typer.Option(help="torch device of learned features (cpu, cuda, cuda:1)")] = "cpu",
     seed: SeedOpt = 0,
@@ -119,17 +160,18 @@ def evaluate(
     """Register pairs and write a JSON report with RR per distance bin and mRR."""
     from pydantic import ValidationError
 
-    from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
+    from pipeline.evaluate import EvalConfig, format_recall_table, protocol_line, run_evaluation, write_report
     from pipeline.pairs import attach_ground_truth, pairs_of_archive, read_pairs_csv
     from pipeline.registration import ESTIMATORS, FpfhConfig, RansacConfig, make_features
 
     _known(estimator, ESTIMATORS, "--estimator")
     try:
         config = EvalConfig(
+            sampler="list" if pairs_file is not None else sampler.value,
             features=features,
             estimator=estimator,
             fpfh=FpfhConfig(voxel_m=voxel, normal_radius_m=3 * voxel, feature_radius_m=5 * voxel),
-            ransac=RansacConfig(max_iterations=max_iterations),
+            ransac=RansacConfig(max_iterations=max_iterations, confidence=confidence),
             max_pairs_per_bin=max_pairs_per_bin,
             device=device,
             seed=seed,
@@ -139,17 +181,18 @@ def evaluate(
         raise typer.BadParameter(str(error)) from None
     except ValueError as error:
         raise typer.BadParameter(str(error), param_hint="--features") from None
-    archive = open_archive_option(dataset.value, root)
+    archive = _open(dataset, root, pose_source)
     if pairs_file is not None:
         try:
             chosen = attach_ground_truth(archive, read_pairs_csv(pairs_file))
         except ValueError as error:
             raise typer.BadParameter(str(error), param_hint="--pairs") from None
     else:
-        chosen = pairs_of_archive(archive, select_sequences(archive, sequences, split, "test"), "eval", seed)
+        test = select_sequences(archive, sequences, split, "test")
+        chosen = pairs_of_archive(archive, test, "eval", seed, sampler=sampler.value)
     report = run_evaluation(archive, chosen, config, extractor=extractor)
     write_report(report, out)
-    typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}"))
+    typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}, {protocol_line(config)}"))
     if report.n_errors:
         typer.echo(f"{report.n_errors} pair(s) could not be read; see 'error' in {out}")
     typer.echo(f"report: {out}")

@@ -12,12 +12,12 @@ if TYPE_CHECKING:
     from pipeline.archives.base import Archive
 
 
-def open_archive_option(dataset: str, root: str | Path) -> Archive:
-    """The archive named by ``--dataset`` / ``--root``; bad input is a usage error naming them."""
+def open_archive_option(dataset: str, root: str | Path, **options: object) -> Archive:
+    """The archive named by ``--dataset`` / ``--root`` (with the reader's ``options``); bad input is a usage error."""
     from pipeline.archives import ArchiveError, open_archive
 
     try:
-        return open_archive(dataset, root)
+        return open_archive(dataset, root, **options)
     except (ArchiveError, ValueError) as error:
         raise typer.BadParameter(str(error), param_hint="--dataset/--root") from None
 

@@ -21,10 +21,30 @@ def test_pairs_writes_evaluation_pairs_with_ground_truth(synthetic_archive, tmp_
     result = invoke("pairs", "--dataset", "kitti", "--root", synthetic_archive / "kitti", "--out", out, "--overlap")
     assert result.exit_code == 0, result.output
     rows = list(csv.DictReader(out.open()))
-    assert rows and {r["sequence"] for r in rows} == {"08"}
-    assert all(len(r["T_target_source"].split()) == 16 and 5 <= float(r["distance_m"]) < 50 for r in rows)
+    assert rows and {r["sequence"] for r in rows} == {"08"} and "(eyoc sampler)" in result.output
+    # EYOC's pairs name the bin they were drawn for; their distance is not checked against it
+    assert all(len(r["T_target_source"].split()) == 16 and float(r["distance_m"]) < 50 for r in rows)
+    assert {r["sampled_bin"] for r in rows} <= {"[5,10)", "[10,20)", "[20,30)", "[30,40)", "[40,50)"}
     overlaps = [float(r["overlap"]) for r in rows]
     assert all(0 <= o <= 1 for o in overlaps) and overlaps[0] > overlaps[-1]  # the nearest bin overlaps most
+    dense = tmp_path / "dense.csv"
+    assert invoke("pairs", "--root", synthetic_archive / "kitti", "--out", dense, "--sampler", "dense").exit_code == 0
+    dense_rows = list(csv.DictReader(dense.open()))
+    assert len(dense_rows) > len(rows) and all(5 <= float(r["distance_m"]) < 50 for r in dense_rows)
+    assert all(r["sampled_bin"] == "" for r in dense_rows)
+
+
+def test_eval_names_its_protocol(synthetic_archive, tmp_path):
+    out = tmp_path / "report.json"
+    args = ("--root", synthetic_archive / "kitti", "--out", out, "--max-pairs-per-bin", 1, "--max-iterations", 20000)
+    result = invoke("eval", *args)
+    assert result.exit_code == 0, result.output
+    assert "EYOC's test pairs, RANSAC 20,000 iterations (every iteration)" in result.output
+    assert "EYOC's mean RRE" in result.output
+    report = json.loads(out.read_text())
+    assert report["config"]["sampler"] == "eyoc" and report["config"]["ransac"]["confidence"] == 1.0
+    result = invoke("eval", *args, "--sampler", "dense", "--confidence", 0.99)
+    assert "dense sampler's pairs, RANSAC 20,000 iterations (early stop at confidence 0.99)" in result.output
 
 
 def test_training_pairs(synthetic_archive, tmp_path):
@@ -39,12 +59,15 @@ def test_eval_on_the_real_pair_writes_the_report(koide_folder, tmp_path):
     pairs = tmp_path / "pairs.csv"
     pairs.write_text("sequence,source,target\nkoide,0,1\n")
     out = tmp_path / "report.json"
-    result = invoke("eval", "--dataset", "folder", "--root", koide_folder, "--pairs", pairs, "--out", out)
+    args = ("--dataset", "folder", "--root", koide_folder, "--pairs", pairs, "--max-iterations", 400_000)
+    result = invoke("eval", *args, "--out", out)
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
     (row,) = report["pairs"]
-    assert row["success"] is True and row["rre_deg"] < 2.5
-    assert report["summary"]["rr"] == 1.0 and "mRR" in result.output
+    assert row["success"] is True and row["rre_deg"] < 2.5 and row["bin"] is None
+    # the 0.5 m pair lies in no distance bin: counted apart, not in RR or the means
+    assert report["summary"]["n_outside_bins"] == 1 and report["summary"]["rr"] is None
+    assert "1 pair(s) outside every bin" in result.output and "listed pairs" in result.output
 
 
 def test_synth_writes_a_readable_archive(tmp_path):
@@ -62,6 +85,9 @@ def test_synth_writes_a_readable_archive(tmp_path):
         (("eval", "--dataset", "folder", "--voxel", "0"), "--voxel"),
         (("synth", "--sequences", "08-test-5"), "NAME:SPLIT:FRAMES"),
         (("pairs", "--dataset", "lidarnet"), "--dataset"),
+        (("pairs", "--dataset", "folder", "--pose-source", "kitti"), "--pose-source"),
+        (("eval", "--dataset", "folder", "--sampler", "random"), "--sampler"),
+        (("eval", "--dataset", "folder", "--confidence", "1.5"), "--confidence"),
     ],
 )
 def test_bad_options_name_the_field(koide_folder, args, message):
