@@ -4,8 +4,10 @@ tIR and AR per epoch, and each row's wall time (issue 14's loop benchmark).
 Every row runs ``caesar train``'s loop (labeling in-process on a local Ray, the student, the EMA teacher) on the
 same archive, segmenter, epochs, pairs and seed, in a fresh process, into ``OUT/<row>``; then its best student
 (chosen on the validation split) is evaluated on the same test pairs (``--eval-pairs-per-bin`` per bin, RANSAC),
-beside FPFH and the random init. The intervals come from one stratified bootstrap over the test pairs shared by
-every row (``pipeline.metrics.bootstrap_recall``), so "Δ mRR" (the row minus CAESAR) is paired.
+beside FPFH and the random init. The test pairs are the dense sampler's and RANSAC stops early at confidence 0.999
+(docs/concepts/evaluation-protocol.md): the demo archive's test sequence is too short for EYOC's sampler, and the
+loop's table is measured on these settings. The intervals come from one stratified bootstrap over the test pairs
+shared by every row (``pipeline.metrics.bootstrap_recall``), so "Δ mRR" (the row minus CAESAR) is paired.
 
 Rows: CAESAR; EYOC (the EYOC-style labeler with SPD off: the paper's baseline); EYOC-style + SPD (isolates the
 labeler); w/o SATR; w/o DCRM; CAESAR and EYOC with seed + 1 (the spread between seeds); CAESAR overlapped
@@ -125,9 +127,13 @@ def evaluate(root: str, features: str, pairs_per_bin: int, iterations: int, seed
     from pipeline.registration import RansacConfig
 
     archive = open_archive("kitti", root)
-    test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed)
+    test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed, sampler="dense")
     config = EvalConfig(
-        features=features, ransac=RansacConfig(max_iterations=iterations), max_pairs_per_bin=pairs_per_bin, seed=seed
+        sampler="dense",
+        features=features,
+        ransac=RansacConfig(max_iterations=iterations, confidence=0.999),
+        max_pairs_per_bin=pairs_per_bin,
+        seed=seed,
     )
     start = time.perf_counter()
     report = run_evaluation(archive, test, config, progress=False)

@@ -4,8 +4,9 @@ The pair: the real SemanticKITTI HDL-64E scan 000000 as source; the target is th
 random rigid transform, with 2 cm noise and a random 70 % of its points (as tests/pipeline/test_registration.py
 does), so the ground truth is exact. Both estimators get the same FPFH features (0.3 m voxels) and the same
 protocol: N random keypoints per cloud, feature nearest neighbours source -> target without mutual filter
-(N correspondences), then SC2-PCR with its KITTI defaults or Open3D RANSAC with the protocol's settings
-(``--ransac-iterations`` at most; the protocol's 4,000,000 with confidence 0.999 early stop).
+(N correspondences), then SC2-PCR with its KITTI defaults or Open3D RANSAC with the protocol's settings but its
+stop (``--ransac-iterations`` at most, the protocol's 4,000,000, with the early stop at confidence 0.999; the
+protocol itself runs every iteration, docs/concepts/evaluation-protocol.md).
 
 "core" is ``sc2pcr`` alone on the N correspondences (no matching); "today" is the implementation before the
 int8 / shared-distance rewrite and the numba kernels, kept below as ``reference_sc2pcr`` (dense cdist blocks, a
@@ -201,7 +202,7 @@ def child(args: argparse.Namespace) -> None:
     estimator: Sc2PcrEstimator | Ransac = (
         Sc2PcrEstimator(Sc2PcrEstimatorConfig(n_points=args.n))
         if args.child == "sc2"
-        else Ransac(RansacConfig(n_points=args.n, max_iterations=args.ransac_iterations))
+        else Ransac(RansacConfig(n_points=args.n, max_iterations=args.ransac_iterations, confidence=0.999))
     )
 
     def run() -> tuple[float, np.ndarray]:

@@ -61,7 +61,7 @@ def labeling_job(root: Path, store: Path, n_pairs: int, workers: int) -> tuple[J
     spec = JobSpec(
         dataset="kitti",
         archive_root=str(root),
-        pairs=PairSelection(protocol="eval", split="test", max_pairs=n_pairs),
+        pairs=PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=n_pairs),
         teacher=TeacherSpec(version="t0", small=True),
         labeler="nn",
         store=str(store),

@@ -182,7 +182,8 @@ class SupervisedTrainer:
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=config.lr_decay)
         self.start_epoch = self._resume()
         self.train_sequences = archive.sequences("train")
-        val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.seed)
+        # checkpoint selection, not the protocol: the dense sampler's pairs, many even on a short validation split
+        val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.seed, sampler="dense")
         self.val_pairs = limit_per_bin(val, config.val_pairs_per_bin)
         if not self.train_sequences:
             raise ValueError(f"{archive.root} has no train sequences to learn from")

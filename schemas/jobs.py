@@ -25,6 +25,9 @@ class PairSelection(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     protocol: Literal["train", "eval"] = Field("train", description="training pairs (I ~ U{1..i_max}) or eval bins")
+    sampler: Literal["eyoc", "dense"] = Field(
+        "eyoc", description="eval pairs: EYOC's test pairs (the protocol) or the dense sampler (short archives)"
+    )
     split: str | None = Field("train", description="archive split whose sequences are used (None: all)")
     sequences: tuple[str, ...] = Field((), description="explicit sequences; overrides split when non-empty")
     i_max: int = Field(1, ge=1, le=1000, description="largest frame interval of training pairs")

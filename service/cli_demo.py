@@ -109,6 +109,12 @@ def demo(
     max_iterations: Annotated[
         int, typer.Option(min=1, help="RANSAC iterations (the protocol's: 4,000,000; 200k fits the demo's budget)")
     ] = 200_000,
+    ransac_confidence: Annotated[
+        float,
+        typer.Option(
+            min=0.0, max=1.0, help="RANSAC's early stop (the protocol's 1.0 runs every iteration; 0.999 fits the demo)"
+        ),
+    ] = 0.999,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """The main job end to end: synthetic archive, segmenter, service, unsupervised loop, evaluation, plots."""
@@ -121,7 +127,7 @@ def demo(
     from pipeline.synth.archive import KITTI_DIR, SynthConfig, SynthSequence
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
     from service.cli import _synthesize
-    from service.cli_train import evaluate_run, run_training
+    from service.cli_train import EvalProtocol, evaluate_run, run_training
 
     stage = Stages(5)
     out = out.resolve()
@@ -176,7 +182,9 @@ def demo(
         records = run_training(spec, run, config, "cpu", url, token, None, "local", elapsed=stage.elapsed)
     stage("the test-split evaluation (student, random init, FPFH) and the plots")
     baselines = {"random init": str(run / "teachers" / "teacher-e000.pt"), "FPFH": "fpfh"}
-    evaluate_run(spec, run, records, eval_pairs_per_bin, max_iterations, "cpu", seed, baselines=baselines)
+    # the demo's test sequence is too short for EYOC's sampler (a few pairs per bin): the dense one, said in the table
+    protocol = EvalProtocol("dense", max_iterations, ransac_confidence)
+    evaluate_run(spec, run, records, eval_pairs_per_bin, protocol, "cpu", seed, baselines=baselines)
     typer.echo(
         f'\nquery the store with DuckDB:\n  python -c "from workers.store import open_store; '
         f"print(open_store('{spec.store}').connect().sql('SELECT epoch, status, count(*), "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -48,6 +49,13 @@ def train(
     token: Annotated[str | None, typer.Option(envvar="CAESAR_TOKEN", help="the service's bearer token")] = None,
     eval_pairs_per_bin: Annotated[int, typer.Option(min=1, help="test pairs per bin for the final evaluation")] = 5,
     max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations of the final evaluation")] = 1_000_000,
+    eval_sampler: Annotated[
+        str, typer.Option(help="test pairs of the final evaluation: eyoc (EYOC's, the protocol) or dense")
+    ] = "eyoc",
+    ransac_confidence: Annotated[
+        float,
+        typer.Option(min=0.0, max=1.0, help="RANSAC's early-stop confidence in the final evaluation (1.0: none)"),
+    ] = 1.0,
     device: Annotated[str, typer.Option(help="torch device of the trainer and the labelers")] = "cpu",
     min_confidence: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="the trainer skips pairs whose label confidence is below this")
@@ -66,12 +74,15 @@ def train(
     from pydantic import ValidationError
 
     from pipeline.fcgf import SMALL_FCGF, FCGFConfig
+    from pipeline.pairs import EVAL_SAMPLERS
     from pipeline.student.loop import LoopConfig
     from pipeline.student.spd import SpdConfig
     from pipeline.student.trainer import StudentConfig
     from pipeline.supervised import AugmentConfig
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
 
+    if eval_sampler not in EVAL_SAMPLERS:
+        raise typer.BadParameter(f"unknown {eval_sampler!r}; valid: {', '.join(EVAL_SAMPLERS)}", "--eval-sampler")
     try:
         config = LoopConfig(
             epochs=epochs,
@@ -104,8 +115,9 @@ def train(
         )
     except ValidationError as error:
         raise typer.BadParameter(str(error)) from None
+    protocol = EvalProtocol(eval_sampler, max_iterations, ransac_confidence)
     records = run_training(spec, out, config, device, url, token, workers, ray_address)
-    evaluate_run(spec, out, records, eval_pairs_per_bin, max_iterations, device, seed)
+    evaluate_run(spec, out, records, eval_pairs_per_bin, protocol, device, seed)
 
 
 def run_training(
@@ -183,19 +195,28 @@ def dcrm_candidates(spec: JobSpec) -> int:
     return int(dcrm.k_candidates)
 
 
+@dataclass(frozen=True)
+class EvalProtocol:
+    """How the loop's final evaluation chooses its test pairs and stops RANSAC."""
+
+    sampler: str  # pipeline.pairs.EVAL_SAMPLERS
+    max_iterations: int
+    confidence: float  # 1.0: every iteration (EYOC's)
+
+
 def evaluate_run(
     spec: JobSpec,
     out: Path,
     records: list[EpochRecord],
     pairs_per_bin: int,
-    max_iterations: int,
+    protocol: EvalProtocol,
     device: str,
     seed: int,
     baselines: dict[str, str] | None = None,
 ) -> None:
     """Table 1 for the best student (chosen on the validation split) on the test split, and the PNG plots."""
     from pipeline.archives import open_archive
-    from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
+    from pipeline.evaluate import EvalConfig, format_recall_table, protocol_line, run_evaluation, write_report
     from pipeline.metrics import RecallSummary
     from pipeline.pairs import pairs_of_archive
     from pipeline.registration import RansacConfig
@@ -208,13 +229,14 @@ def evaluate_run(
 
     typer.echo(format_epoch_table(records))
     archive = open_archive(spec.dataset, spec.archive_root)
-    test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed)
+    test = pairs_of_archive(archive, archive.sequences("test"), "eval", seed=seed, sampler=protocol.sampler)
     best = out / "checkpoints" / "best.pt"
     summaries: dict[str, RecallSummary] = {}
     for name, features in {"student": str(best), **(baselines or {})}.items():
         config = EvalConfig(
+            sampler=protocol.sampler,
             features=features,
-            ransac=RansacConfig(max_iterations=max_iterations),
+            ransac=RansacConfig(max_iterations=protocol.max_iterations, confidence=protocol.confidence),
             max_pairs_per_bin=pairs_per_bin,
             device=device,
             seed=seed,
@@ -222,7 +244,8 @@ def evaluate_run(
         report = run_evaluation(archive, test, config)
         write_report(report, out / f"report_{name.replace(' ', '_')}.json")
         summaries[name] = report.summary
-        typer.echo(format_recall_table(report.summary, f"\n{name} ({features}) + RANSAC on the test split"))
+        title = f"\n{name} ({features}) + RANSAC on the test split, {protocol_line(config)}"
+        typer.echo(format_recall_table(report.summary, title))
     plot_recall_bars(summaries, out / "rr_per_bin.png")
     plot_average_rank(records, out / "average_rank.png", dcrm_candidates(spec))
     plot_inlier_ratio(records, out / "label_inlier_ratio.png")

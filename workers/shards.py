@@ -55,7 +55,7 @@ def select_pairs(spec: JobSpec, archive: Archive) -> list[ScanPair]:
         sequences = sorted(archive.sequences(selection.split if archive.has_splits else None))
     if not sequences:
         raise ValueError(f"no sequences to label in {spec.archive_root} (split {selection.split!r})")
-    pairs = pairs_of_archive(archive, sequences, selection.protocol, selection.seed, selection.i_max)
+    pairs = pairs_of_archive(archive, sequences, selection.protocol, selection.seed, selection.i_max, selection.sampler)
     unique: dict[str, ScanPair] = {}
     for pair in pairs:
         unique.setdefault(pair.pair_id, pair)

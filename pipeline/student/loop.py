@@ -134,7 +134,8 @@ class UnsupervisedLoop:
             (self.out / sub).mkdir(parents=True, exist_ok=True)
         semantic_dim = getattr(segmenter, "embedding_dim", None)
         self.trainer = StudentTrainer(archive, self.out, config.student, semantic_dim, device)
-        val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.student.seed)
+        # checkpoint selection, not the protocol: the dense sampler's pairs, many even on a short validation split
+        val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.student.seed, sampler="dense")
         self.val_pairs = limit_per_bin(val, config.val_pairs_per_bin)
         self.records: list[EpochRecord] = self._load_records()
 

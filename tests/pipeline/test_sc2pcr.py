@@ -459,7 +459,8 @@ def test_match_features_is_the_euclidean_nearest_neighbour():
 
 def test_sc2_registers_fpfh_on_synthetic_pairs_beyond_10m(synthetic_archive):
     archive = open_archive("kitti", synthetic_archive / "kitti")
-    far = [p for p in pairs_of_archive(archive, ["08"], "eval", seed=0) if 10.0 < p.distance_m < 15.0]
+    dense = pairs_of_archive(archive, ["08"], "eval", seed=0, sampler="dense")
+    far = [p for p in dense if 10.0 < p.distance_m < 15.0]
     assert len(far) >= 2
     fpfh, estimator = Fpfh(), make_estimator("sc2")
     for pair in far[:2]:

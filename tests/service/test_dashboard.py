@@ -50,7 +50,7 @@ def job_body(store: str, max_pairs: int, **overrides: Any) -> dict[str, Any]:
     body = {
         "dataset": "kitti",
         "archive_root": "kitti",
-        "pairs": {"protocol": "eval", "split": "test", "max_pairs": max_pairs},
+        "pairs": {"protocol": "eval", "sampler": "dense", "split": "test", "max_pairs": max_pairs},
         "teacher": {"version": "t0", "small": True},
         "labeler": "nn",
         "store": store,

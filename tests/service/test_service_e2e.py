@@ -43,7 +43,7 @@ def job_body(store: str, max_pairs: int, teacher: str = "t0", **overrides: Any) 
     body: dict[str, Any] = {
         "dataset": "kitti",
         "archive_root": "kitti",
-        "pairs": {"protocol": "eval", "split": "test", "max_pairs": max_pairs},
+        "pairs": {"protocol": "eval", "sampler": "dense", "split": "test", "max_pairs": max_pairs},
         "teacher": {"version": teacher, "small": True},
         "labeler": "nn",
         "labeler_options": {"max_labels": 500},

@@ -26,7 +26,7 @@ def small_kitti(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def make_spec(archive_root: Path, store: Path, **overrides: Any) -> JobSpec:
     """An "nn" labeling job with the small random teacher over evaluation pairs of sequence 08."""
-    pairs = overrides.pop("pairs", PairSelection(protocol="eval", split="test", max_pairs=6))
+    pairs = overrides.pop("pairs", PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=6))
     fields: dict[str, Any] = {
         "dataset": "kitti",
         "archive_root": str(archive_root),

@@ -77,7 +77,7 @@ def test_corrupt_scans_become_failed_rows(
 
 
 def test_rerun_after_all_shards_committed_only_rewrites_the_manifest(spec_factory: Callable[..., JobSpec]) -> None:
-    spec = spec_factory(pairs=PairSelection(protocol="eval", split="test", max_pairs=4))
+    spec = spec_factory(pairs=PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=4))
     first = execute_job(spec, "job-rerun")
     assert first.progress.state == "succeeded"
     store = open_store(spec.store)
@@ -91,7 +91,7 @@ def test_rerun_after_all_shards_committed_only_rewrites_the_manifest(spec_factor
 
 
 def test_in_flight_work_is_bounded(spec_factory: Callable[..., JobSpec]) -> None:
-    spec = spec_factory(shard_size=1, pairs=PairSelection(protocol="eval", split="test", max_pairs=5))
+    spec = spec_factory(shard_size=1, pairs=PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=5))
     running: list[int] = []
     report = execute_job(spec, "job-bounded", on_progress=lambda p: running.append(p.shards.running), num_workers=1)
     assert report.progress.state == "succeeded"
@@ -102,7 +102,7 @@ def test_in_flight_work_is_bounded(spec_factory: Callable[..., JobSpec]) -> None
 
 
 def test_cancel_stops_scheduling_and_a_rerun_resumes(spec_factory: Callable[..., JobSpec]) -> None:
-    spec = spec_factory(shard_size=1, pairs=PairSelection(protocol="eval", split="test", max_pairs=5))
+    spec = spec_factory(shard_size=1, pairs=PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=5))
     progress: list[JobProgress] = []
     cancelled = execute_job(
         spec, "job-cancel", on_progress=progress.append, should_cancel=lambda: any(p.shards.committed for p in progress)
@@ -121,7 +121,7 @@ def test_cancel_stops_scheduling_and_a_rerun_resumes(spec_factory: Callable[...,
 
 
 def test_a_second_teacher_on_an_epoch_is_refused(spec_factory: Callable[..., JobSpec]) -> None:
-    spec = spec_factory(pairs=PairSelection(protocol="eval", split="test", max_pairs=2))
+    spec = spec_factory(pairs=PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=2))
     assert run_job(spec, "job-t0").state == "succeeded"
     other = spec.model_copy(update={"teacher": spec.teacher.model_copy(update={"version": "t1"})})
     final = run_job(other, "job-t1")
@@ -139,7 +139,9 @@ def test_bad_labeler_options_fail_the_job_with_the_reason(spec_factory: Callable
 def test_a_job_counts_the_published_pairs_below_its_confidence_threshold(
     spec_factory: Callable[..., JobSpec],
 ) -> None:
-    spec = spec_factory(pairs=PairSelection(protocol="eval", split="test", max_pairs=4), min_confidence=0.5)
+    spec = spec_factory(
+        pairs=PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=4), min_confidence=0.5
+    )
     final = run_job(spec, "job-confidence")
     assert final.state == "succeeded", final.error
     con = open_store(spec.store).connect()

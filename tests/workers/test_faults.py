@@ -108,7 +108,10 @@ def harness(tmp_path_factory: pytest.TempPathFactory, s3_proxy: s3_server.Endpoi
 
 def fault_spec(small_kitti: Path, store: Path) -> JobSpec:
     return make_spec(
-        small_kitti, store, shard_size=1, pairs=PairSelection(protocol="eval", split="test", max_pairs=N_PAIRS)
+        small_kitti,
+        store,
+        shard_size=1,
+        pairs=PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=N_PAIRS),
     )
 
 
@@ -159,7 +162,7 @@ def bucket_archive(s3_endpoint: str, small_kitti: Path) -> str:
 
 
 def bucket_spec(bucket_archive: str, store: str, **overrides: Any) -> JobSpec:
-    pairs = PairSelection(protocol="eval", split="test", max_pairs=N_PAIRS)
+    pairs = PairSelection(protocol="eval", sampler="dense", split="test", max_pairs=N_PAIRS)
     return make_spec(bucket_archive, store, shard_size=1, pairs=pairs, **overrides)  # type: ignore[arg-type]
 
 
