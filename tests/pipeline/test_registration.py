@@ -89,7 +89,8 @@ def test_confidence_one_runs_every_iteration(capfd):
     points = np.random.default_rng(0).uniform(-20, 20, size=(300, 3))
     source = Features(points, np.eye(300, dtype=np.float32))
     every = RansacConfig(n_points=300, distance_m=1e6, edge_length=1e-9, max_iterations=2500)
-    assert RansacConfig().confidence == 1.0
+    eyoc = open3d().pipelines.registration.RANSACConvergenceCriteria(4000000, 10000)  # EYOC's test script
+    assert RansacConfig().confidence == eyoc.confidence == 1.0  # Open3D clamps the 10000 to 1.0
     assert _validations(capfd, every, source) == 2500
     assert _validations(capfd, every.model_copy(update={"confidence": 0.999}), source) < 50
     with pytest.raises(ValueError, match="less than or equal to 1"):
