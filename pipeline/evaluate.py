@@ -124,8 +124,14 @@ def evaluate_pairs(
         for k, r in enumerate(rows)
         if r.distance_m is not None and r.success is not None and r.rre_deg is not None and r.rte_m is not None
     ]
-    columns = list(zip(*scored, strict=True)) if scored else [()] * 5
-    summary = summarize(*columns[:4], bins=bins, assigned=columns[4])
+    summary = summarize(
+        [s[0] for s in scored],
+        [s[1] for s in scored],
+        [s[2] for s in scored],
+        [s[3] for s in scored],
+        bins,
+        assigned=[s[4] for s in scored],
+    )
     return EvalReport(rows, summary, len(rows) - len(scored), config or {})
 
 

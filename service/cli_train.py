@@ -82,7 +82,8 @@ def train(
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
 
     if eval_sampler not in EVAL_SAMPLERS:
-        raise typer.BadParameter(f"unknown {eval_sampler!r}; valid: {', '.join(EVAL_SAMPLERS)}", "--eval-sampler")
+        valid = ", ".join(EVAL_SAMPLERS)
+        raise typer.BadParameter(f"unknown {eval_sampler!r}; valid: {valid}", param_hint="--eval-sampler")
     try:
         config = LoopConfig(
             epochs=epochs,
