@@ -56,11 +56,32 @@ class Protocol(str, Enum):
     train = "train"
 
 
+class Sampler(str, Enum):
+    eyoc = "eyoc"
+    dense = "dense"
+
+
+class PoseSource(str, Enum):
+    semantickitti = "semantickitti"
+    kitti = "kitti"
+
+
 RootOpt = Annotated[Path, typer.Option(exists=True, file_okay=False, help="archive root folder")]
 SplitOpt = Annotated[
     str | None,
     typer.Option(
         help="split used when --sequences is not given: train, val or test (default: test; folders have none)"
+    ),
+]
+SamplerOpt = Annotated[
+    Sampler,
+    typer.Option(help="evaluation pairs: eyoc (EYOC's test pairs, the protocol) or dense (short archives)"),
+]
+PoseSourceOpt = Annotated[
+    PoseSource | None,
+    typer.Option(
+        help="KITTI pose file where a sequence has both: semantickitti (sequences/NN/poses.txt, EYOC's; the "
+        "default) or kitti (poses/NN.txt)"
     ),
 ]
 
@@ -74,6 +95,8 @@ def pairs(
     sequences: SequencesOpt = None,
     split: SplitOpt = None,
     protocol: Annotated[Protocol, typer.Option(help="eval: distance bins; train: intervals 1..I_max")] = Protocol.eval,
+    sampler: SamplerOpt = Sampler.eyoc,
+    pose_source: PoseSourceOpt = None,
     i_max: Annotated[int, typer.Option(min=1, help="largest frame interval of training pairs")] = 1,
     stride: Annotated[
         int | None,
@@ -94,9 +117,9 @@ def pairs(
     from pipeline.geometry import overlap_ratio
     from pipeline.pairs import pairs_of_archive, write_pairs_csv
 
-    archive = open_archive_option(dataset, root, folder)
+    archive = open_archive_option(dataset, root, folder, pose_source.value if pose_source else None)
     chosen = select_sequences(archive, sequences, split, "test")
-    found = pairs_of_archive(archive, chosen, protocol.value, seed, i_max, stride=stride)
+    found = pairs_of_archive(archive, chosen, protocol.value, seed, i_max, stride=stride, sampler=sampler.value)
     if not found:
         bad_input(no_pairs_found(archive, chosen, protocol.value), "--sequences/--split/--protocol")
     if overlap:
@@ -114,7 +137,8 @@ def pairs(
             for p in tqdm(found, desc="overlap", unit="pair")
         ]
     write_pairs_csv(out, found)
-    typer.echo(f"wrote {len(found)} pairs to {out}")
+    drawn = f" ({sampler.value} sampler)" if protocol is Protocol.eval else ""
+    typer.echo(f"wrote {len(found)} pairs{drawn} to {out}")
 
 
 def no_pairs_found(archive: Any, sequences: list[str], protocol: str) -> str:
@@ -138,10 +162,16 @@ def evaluate(
             "--pairs", exists=True, dir_okay=False, help="CSV with sequence,source,target (frame ids) to evaluate"
         ),
     ] = None,
+    sampler: SamplerOpt = Sampler.eyoc,
+    pose_source: PoseSourceOpt = None,
     features: Annotated[str, typer.Option(help="fpfh, or the path of an FCGF checkpoint")] = "fpfh",
     voxel: Annotated[float, typer.Option(min=0.01, help="voxel size (m) of the features")] = 0.3,
     estimator: Annotated[str, typer.Option(help="estimator: ransac, sc2")] = "ransac",
-    max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations at most")] = 4_000_000,
+    max_iterations: Annotated[int, typer.Option(min=1, help="RANSAC iterations (EYOC's: 4,000,000)")] = 4_000_000,
+    confidence: Annotated[
+        float,
+        typer.Option(min=0.0, max=1.0, help="RANSAC's early-stop confidence; 1.0 (EYOC's) runs every iteration"),
+    ] = 1.0,
     max_pairs_per_bin: Annotated[int | None, typer.Option(min=1, help="evenly subsample each bin (quick runs)")] = None,
     device: DeviceOpt = "cpu",
     seed: SeedOpt = 0,
@@ -150,7 +180,7 @@ def evaluate(
     """Register pairs and write a JSON report with RR per distance bin and mRR (exit code 3: unreadable pairs)."""
     from pydantic import ValidationError
 
-    from pipeline.evaluate import EvalConfig, format_recall_table, run_evaluation, write_report
+    from pipeline.evaluate import EvalConfig, format_recall_table, protocol_line, run_evaluation, write_report
     from pipeline.pairs import (
         PairSelectionError,
         attach_ground_truth,
@@ -163,17 +193,18 @@ def evaluate(
     _known(estimator, ESTIMATORS, "--estimator")
     with refused_as(None, ValidationError):
         config = EvalConfig(
+            sampler="list" if pairs_file is not None else sampler.value,
             features=features,
             estimator=estimator,
             fpfh=FpfhConfig(voxel_m=voxel, normal_radius_m=3 * voxel, feature_radius_m=5 * voxel),
-            ransac=RansacConfig(max_iterations=max_iterations),
+            ransac=RansacConfig(max_iterations=max_iterations, confidence=confidence),
             max_pairs_per_bin=max_pairs_per_bin,
             device=device,
             seed=seed,
         )
     with refused_as("--features", ValueError):
         extractor = make_features(config.features, config.fpfh, config.device)
-    archive = open_archive_option(dataset, root, folder)
+    archive = open_archive_option(dataset, root, folder, pose_source.value if pose_source else None)
     if pairs_file is not None:
         with refused_as("--pairs", PairSelectionError):
             listed = read_pairs_csv(pairs_file)
@@ -181,12 +212,12 @@ def evaluate(
         chosen = attach_ground_truth(archive, listed)
     else:
         searched = select_sequences(archive, sequences, split, "test")
-        chosen = pairs_of_archive(archive, searched, "eval", seed)
+        chosen = pairs_of_archive(archive, searched, "eval", seed, sampler=sampler.value)
         if not chosen:
             bad_input(no_pairs_found(archive, searched, "eval"), "--sequences/--split")
     report = run_evaluation(archive, chosen, config, extractor=extractor)
     write_report(report, out)
-    typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}"))
+    typer.echo(format_recall_table(report.summary, f"{features} + {estimator} on {root}, {protocol_line(config)}"))
     typer.echo(f"report: {out}")
     if report.n_errors:
         typer.echo(f"{report.n_errors} pair(s) could not be read; see 'error' in {out}")

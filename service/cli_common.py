@@ -207,15 +207,20 @@ def folder_options(
     )
 
 
-def open_archive_option(dataset: str, root: str | Path, options: dict[str, Any] | None = None) -> Archive:
-    """The archive named by ``--dataset`` / ``--root`` (folder: with its reader's options)."""
+def open_archive_option(
+    dataset: str, root: str | Path, options: dict[str, Any] | None = None, pose_source: str | None = None
+) -> Archive:
+    """The archive named by ``--dataset`` / ``--root`` (folder: with its reader's options; KITTI: ``--pose-source``)."""
     from pipeline.archives import ArchiveError, open_archive
 
     if options and dataset != "folder":
         names = ", ".join("--" + name.replace("_", "-") for name in sorted(options))
         bad_input(f"{names}: options of folder archives, not of {dataset} ones", "--dataset")
+    if pose_source is not None and dataset != "kitti":
+        bad_input(f"applies to --dataset kitti, not {dataset}", "--pose-source")
+    reader = dict(options or {}) | ({"pose_source": pose_source} if pose_source is not None else {})
     with refused_as("--dataset/--root", ArchiveError, ValueError):
-        return open_archive(dataset, root, **(options or {}))
+        return open_archive(dataset, root, **reader)
 
 
 def select_sequences(archive: Archive, sequences: str | None, split: str | None, default_split: str) -> list[str]:

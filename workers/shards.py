@@ -62,7 +62,13 @@ def select_pairs(spec: JobSpec, archive: Archive) -> list[ScanPair]:
     if not sequences:
         raise PairSelectionError(f"no sequences to label in {spec.archive_root} (split {selection.split!r})")
     pairs = pairs_of_archive(
-        archive, sequences, selection.protocol, selection.seed, selection.i_max, stride=selection.stride
+        archive,
+        sequences,
+        selection.protocol,
+        selection.seed,
+        selection.i_max,
+        stride=selection.stride,
+        sampler=selection.sampler,
     )
     chosen = _first_pairs(pairs, selection.max_pairs)
     if not chosen:
