@@ -145,7 +145,8 @@ def no_pairs_found(archive: Any, sequences: list[str], protocol: str) -> str:
     """What a selection without pairs searched: the sequences, their frame counts, the protocol's rule."""
     counts = ", ".join(f"{s} ({len(archive.index(s).frames)} frames)" for s in sequences)
     rule = "distance bins 5-50 m" if protocol == "eval" else "a pair every --stride frames"
-    return f"no {protocol} pairs ({rule}) in {archive.root}, sequences {counts}; give --pairs CSV to list pairs"
+    short = "; --sampler dense for drives too short for EYOC's test pairs" if protocol == "eval" else ""
+    return f"no {protocol} pairs ({rule}) in {archive.root}, sequences {counts}; give --pairs CSV to list pairs{short}"
 
 
 @app.command("eval")

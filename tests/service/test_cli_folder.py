@@ -131,7 +131,10 @@ def test_kitti_and_tum_poses_give_the_same_pairs(tmp_path: Path, writer: str) ->
     out = {}
     for name, extra in {"kitti": (), "tum": ("--poses", "trajectory.tum", "--poses-format", "tum")}.items():
         out[name] = tmp_path / f"{name}.csv"
-        code, output = caesar("pairs", "--dataset", "folder", "--root", tmp_path / "drive", "--out", out[name], *extra)
+        drive = tmp_path / "drive"  # 20 frames: too short for EYOC's test pairs, so the dense sampler
+        code, output = caesar(
+            "pairs", "--dataset", "folder", "--root", drive, "--sampler", "dense", "--out", out[name], *extra
+        )
         assert code == 0, output
     kitti, tum = (list(csv.DictReader(out[n].open())) for n in ("kitti", "tum"))
     assert kitti and [(r["source"], r["target"]) for r in kitti] == [(r["source"], r["target"]) for r in tum]
