@@ -370,14 +370,52 @@ def cache_stats(root: str | Path) -> list[CacheKeyStats]:
     return found
 
 
+@dataclass(frozen=True)
+class PruneResult:
+    removed: int  # entries deleted
+    bytes_removed: int
+    bytes_left: int  # entry bytes under the root afterwards
+
+
+def prune_cache(root: str | Path, max_bytes: int) -> PruneResult:
+    """Bring a local cache root's entries (every key folder) under ``max_bytes``, least recently used first.
+
+    An entry's last use is the later of its access and modification times (Linux's default ``relatime`` updates
+    the access time on the first read after a write and then at most once a day, so the order is by day of
+    last use). Removing an entry is always safe: the next lookup of that scan computes it again.
+    """
+    if max_bytes < 0:
+        raise ValueError(f"max_bytes must be >= 0, got {max_bytes}")
+    base = Path(objstore.normalize(root))
+    if not (base / MANIFEST).is_file():
+        raise ScanCacheError(f"{root} is not a scan cache root (no {MANIFEST})")
+    entries = []
+    for path in base.glob(f"seg=*/voxel=*/*/*/*{ENTRY_SUFFIX}"):
+        try:
+            stat = path.stat()
+        except FileNotFoundError:  # removed meanwhile (another prune, a replaced entry)
+            continue
+        entries.append((max(stat.st_atime, stat.st_mtime), stat.st_size, path))
+    total = sum(size for _, size, _ in entries)
+    removed = freed = 0
+    for _, size, path in sorted(entries, key=lambda e: (e[0], str(e[2]))):
+        if total - freed <= max_bytes:
+            break
+        path.unlink(missing_ok=True)
+        removed, freed = removed + 1, freed + size
+    return PruneResult(removed, freed, total - freed)
+
+
 __all__ = [
     "FORMAT_VERSION",
     "CacheCounters",
     "CacheKeyStats",
+    "PruneResult",
     "ScanCache",
     "ScanCacheError",
     "cache_stats",
     "check_writable",
     "embeddings_at",
+    "prune_cache",
     "segmenter_hash",
 ]

@@ -343,6 +343,8 @@ class ManifestFile(BaseModel):
     n_failed: int
     n_labels: int
     bytes: int
+    # the shards a compacted file holds (``workers.compaction``); empty for a shard's own file (``shard``)
+    shards: tuple[int, ...] = ()
 
 
 class EpochManifest(_Record):
@@ -366,6 +368,8 @@ class EpochManifest(_Record):
     row_group_size: int = ROW_GROUP_SIZE
     gt_inlier_threshold_m: float = GT_INLIER_THRESHOLD_M
     job_spec: dict[str, Any] = Field(default_factory=dict)  # the JobSpec that produced the epoch
+    compacted_at: str | None = None  # when the shard files were compacted into ``files`` (None: never)
+    retired_files: tuple[str, ...] = ()  # shard files replaced by compaction, removed after a grace period
 
 
 def utc_now() -> str:

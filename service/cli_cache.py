@@ -102,3 +102,22 @@ def stats(cache_root: Annotated[Path, typer.Option(exists=True, file_okay=False,
             f"{key.bytes_per_entry / 1e6:>9.2f}"
         )
     typer.echo(f"{len(keys)} keys, {sum(k.entries for k in keys)} entries, {sum(k.bytes for k in keys) / 1e6:.1f} MB")
+
+
+@cache_app.command("prune")
+def prune(
+    cache_root: Annotated[Path, typer.Option(exists=True, file_okay=False, help="cache root")],
+    max_gb: Annotated[float, typer.Option(min=0, help="the cap: entry bytes left under the root, GB")],
+) -> None:
+    """Remove the least recently used entries until the cache holds at most --max-gb (they are recomputed when
+    a job needs them again)."""
+    from pipeline.scan_cache import ScanCacheError, prune_cache
+
+    try:
+        result = prune_cache(cache_root, int(max_gb * 1e9))
+    except ScanCacheError as error:
+        raise typer.BadParameter(str(error), param_hint="--cache-root") from None
+    typer.echo(
+        f"{cache_root}: {result.removed} entries removed ({result.bytes_removed / 1e9:.2f} GB), "
+        f"{result.bytes_left / 1e9:.2f} GB left"
+    )

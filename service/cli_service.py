@@ -173,6 +173,34 @@ def store_stats(
         typer.echo(f"... {stats.failed_total - len(stats.failed_pairs)} more failed pairs")
 
 
+@store_app.command("compact")
+def store_compact(
+    store: Annotated[str, typer.Argument(help="the store: a folder, or a bucket URI (s3://bucket/labels)")],
+    epoch: Annotated[int, typer.Option(min=0, help="committed, complete epoch")],
+    max_file_mb: Annotated[float, typer.Option(min=1, help="largest compacted file, MB of Parquet")] = 256,
+    grace_s: Annotated[
+        float, typer.Option(min=0, help="keep the replaced shard files this long for readers that listed them")
+    ] = 3600,
+) -> None:
+    """Rewrite an epoch's shard files into a few large files (fast statistics and reads); a second run after the
+    grace period removes the replaced shard files."""
+    from pipeline import objstore
+    from workers.compaction import compact_epoch, remove_retired
+    from workers.store import StoreError, open_store
+
+    try:
+        label_store = open_store(objstore.normalize(store))
+        result = compact_epoch(label_store, epoch, max_file_bytes=int(max_file_mb * 2**20))
+        removed = remove_retired(label_store, epoch, grace_s)
+    except StoreError as error:
+        raise typer.BadParameter(str(error), param_hint="STORE/--epoch") from None
+    typer.echo(
+        f"store {store}, epoch {epoch}: {result.files_before} files -> {result.files_after} "
+        f"({result.rows} rows, {result.bytes_after / 1e6:.1f} MB) in {result.seconds:.1f} s; "
+        f"{len(removed)} replaced shard files removed"
+    )
+
+
 # -- helpers -----------------------------------------------------------------------------------------------------
 def _spec(**fields: Any) -> JobSpec:
     from pydantic import ValidationError

@@ -7,6 +7,7 @@ files never change.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections import OrderedDict
@@ -16,12 +17,16 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-DISTANCE_BINS: tuple[tuple[float, float], ...] = ((5, 10), (10, 20), (20, 30), (30, 40), (40, 50))
+# from 0 m, so training pairs (I_max 1-30 frames: mostly under 5 m at I_max 1) fall in a bin; the evaluation
+# protocol's bins from 5 m up; pairs of 50 m and more (or without a distance) are "out_of_range"
+DISTANCE_BINS: tuple[tuple[float, float], ...] = ((0, 5), (5, 10), (10, 20), (20, 30), (30, 40), (40, 50))
 OUT_OF_RANGE = "out_of_range"
 QUANTILES: tuple[float, ...] = (0.05, 0.25, 0.5, 0.75, 0.95)
 QUANTILE_COLUMNS = ("gt_inlier_ratio", "ar_before", "ar_after", "n_labels", "confidence")  # over ok pairs
 LOW_CONFIDENCE = 0.5  # ok pairs below this label confidence are counted per distance bin
 _LIST_DEPTH = 3  # how deep under a store root GET /stores looks for stores
+
+log = logging.getLogger(__name__)
 
 
 class PathNotAllowed(ValueError):
@@ -36,7 +41,8 @@ def resolve_under(roots: Sequence[Path], value: str, *, must_exist: bool, what: 
     """``value`` resolved (symlinks followed) and checked to lie under one of ``roots``.
 
     A relative ``value`` is taken relative to each root in turn (the first root that has it, else the first
-    root). Raises PathNotAllowed with a message naming the roots.
+    root). Raises PathNotAllowed with a message that names ``value`` and the reason only: the resolved path and
+    the roots are the server's own and go to its log.
     """
     if "\x00" in value:
         raise PathNotAllowed(f"{what} contains a NUL byte")
@@ -49,13 +55,22 @@ def resolve_under(roots: Sequence[Path], value: str, *, must_exist: bool, what: 
         resolved = chosen.resolve(strict=False)
         exists = resolved.exists()
     except (OSError, RuntimeError) as error:  # ~user of no such user, symlink loops, names too long
-        raise PathNotAllowed(f"{what} {value!r} cannot be resolved: {error}") from None
+        log.info("refused %s %r: cannot be resolved: %s", what, value, error)
+        raise PathNotAllowed(
+            f"{what} {value!r} cannot be resolved (a symlink loop, an unknown ~user or a name too long)"
+        ) from None
     if not any(resolved == root or resolved.is_relative_to(root) for root in roots):
-        listed = ", ".join(str(r) for r in roots)
-        raise PathNotAllowed(f"{what} {value!r} resolves to {resolved}, outside the allowed roots ({listed})")
+        log.info("refused %s %r: resolves to %s, outside the roots %s", what, value, resolved, [str(r) for r in roots])
+        raise PathNotAllowed(f"{what} {value!r} is outside the folders this service serves")
     if must_exist and not exists:
-        raise PathNotAllowed(f"{what} {value!r} does not exist (resolved to {resolved})")
+        log.info("refused %s %r: %s does not exist", what, value, resolved)
+        raise PathNotAllowed(f"{what} {value!r} does not exist")
     return resolved
+
+
+def public_message(message: str, path: Path | str, name: str) -> str:
+    """``message`` with the server's path of a caller's value (``path``) written as the caller wrote it (``name``)."""
+    return message.replace(str(path), name) if str(path) else message
 
 
 def store_name(roots: Sequence[Path], path: Path) -> str:
@@ -63,7 +78,8 @@ def store_name(roots: Sequence[Path], path: Path) -> str:
     for root in roots:
         if path == root or path.is_relative_to(root):
             return path.relative_to(root).as_posix() or "."
-    raise PathNotAllowed(f"store {path} is outside the store roots")
+    log.info("store %s is outside the store roots %s", path, [str(r) for r in roots])
+    raise PathNotAllowed("the store is outside the folders this service serves")
 
 
 class StoreSummary(BaseModel):
@@ -170,7 +186,8 @@ def epoch_stats(path: Path | str, name: str, epoch: int, failed_limit: int = 100
     except StoreNotFoundError:
         raise StoreNotFound(f"no label store {name!r}") from None
     except (StoreError, FileNotFoundError, ValueError) as error:  # a missing bucket, a denied request
-        raise StoreNotFound(f"no label store {name!r}: {error}") from None
+        log.info("store %r (%s) cannot be opened: %s", name, path, error)
+        raise StoreNotFound(f"no label store {name!r}: {public_message(str(error), path, name)}") from None
     if epoch not in epochs:
         raise StoreNotFound(f"store {name!r} has no committed epoch {epoch}; committed: {epochs}")
     key = (str(path), epoch, f"{failed_limit}:{_manifest_key(store, epoch)}")

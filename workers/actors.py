@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from pipeline.archives import Archive, open_archive
 from pipeline.labeler.base import labeler_config, make_labeler
@@ -104,13 +105,7 @@ class ShardLabeler:
                 task.shard, task.attempt, existing, False, False, time.perf_counter() - start, self.worker
             )
         self.store.record_attempt(spec.epoch, task.shard, task.attempt, task.job_id, self.worker)
-        archive = RecordingArchive(self.archive)
-        cache_before = self.cache.counters.copy() if self.cache is not None else CacheCounters()
-        labeled = self.runner.label(archive, task.pairs)
-        cache_counts = self.cache.counters.minus(cache_before) if self.cache is not None else CacheCounters()
-        ratios = [gt_inlier_ratio(lp, archive.points) for lp in labeled]
-        archive.points.clear()
-        table = rows_to_table(labeled, spec.teacher.version, spec.epoch, ratios)
+        table, cache_counts = self.label_rows(task)
         outcome = self.store.write_shard(
             table,
             spec.epoch,
@@ -124,6 +119,16 @@ class ShardLabeler:
         seconds = time.perf_counter() - start
         record, won = outcome.record, outcome.won
         return ShardResult(task.shard, task.attempt, record, True, won, seconds, self.worker, cache_counts)
+
+    def label_rows(self, task: ShardTask) -> tuple[pa.Table, CacheCounters]:
+        """The shard's store rows (ground-truth inlier ratios added) and the scan cache's lookups for them."""
+        archive = RecordingArchive(self.archive)
+        cache_before = self.cache.counters.copy() if self.cache is not None else CacheCounters()
+        labeled = self.runner.label(archive, task.pairs)
+        cache_counts = self.cache.counters.minus(cache_before) if self.cache is not None else CacheCounters()
+        ratios = [gt_inlier_ratio(lp, archive.points) for lp in labeled]
+        archive.points.clear()
+        return rows_to_table(labeled, self.spec.teacher.version, self.spec.epoch, ratios), cache_counts
 
 
 def job_cache(spec: JobSpec, segmenter: Segmenter | None, voxel_size: float) -> ScanCache | None:
@@ -181,11 +186,14 @@ class RecordingArchive:
         return scan
 
 
-def labeler_actor_class(spec: JobSpec, name: str | None = None, namespace: str | None = None) -> Any:
+def labeler_actor_class(
+    spec: JobSpec, name: str | None = None, namespace: str | None = None, actor_class: type | None = None
+) -> Any:
     """``ShardLabeler`` as a Ray actor class with the job's resources: one GPU per actor for CUDA, else one CPU.
 
     Actors are not restarted by Ray (``max_restarts=0``): the driver replaces a dead actor itself and retries
-    its shards, so a shard's side effects are under the driver's control.
+    its shards, so a shard's side effects are under the driver's control. ``actor_class``: a subclass of
+    ``ShardLabeler`` to run instead (the scale benchmark's instant labeler).
     """
     import ray
 
@@ -195,6 +203,8 @@ def labeler_actor_class(spec: JobSpec, name: str | None = None, namespace: str |
         options["name"] = name
     if namespace is not None:
         options["namespace"] = namespace
+    if actor_class is not None and actor_class is not ShardLabeler:
+        return ray.remote(actor_class).options(**options)
     global _REMOTE_SHARD_LABELER
     if _REMOTE_SHARD_LABELER is None:
         _REMOTE_SHARD_LABELER = ray.remote(ShardLabeler)

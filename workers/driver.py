@@ -86,13 +86,16 @@ def execute_job(
     on_progress: Callable[[JobProgress], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     num_workers: int | None = None,
+    actor_class: type | None = None,
 ) -> JobReport:
-    """``run_job`` with the driver's report (pool size, in-flight maximum, attempts, time inside actors)."""
+    """``run_job`` with the driver's report (pool size, in-flight maximum, attempts, time inside actors).
+
+    ``actor_class``: a ``workers.actors.ShardLabeler`` subclass to run as the labeler actors (benchmarks)."""
     import ray
 
     if not ray.is_initialized():
         raise RuntimeError("Ray is not connected: call workers.cluster.connect(...) before running a job")
-    run = _JobRun(spec, job_id, on_progress, should_cancel or (lambda: False), num_workers)
+    run = _JobRun(spec, job_id, on_progress, should_cancel or (lambda: False), num_workers, actor_class)
     try:
         return run.execute()
     finally:
@@ -138,14 +141,17 @@ class _JobRun:
         on_progress: Callable[[JobProgress], None] | None,
         should_cancel: Callable[[], bool],
         num_workers: int | None,
+        actor_class: type | None = None,
     ) -> None:
         self.spec, self.job_id, self.on_progress, self.should_cancel = spec, job_id, on_progress, should_cancel
-        self.num_workers_requested = num_workers
+        self.num_workers_requested, self.actor_class = num_workers, actor_class
         self.run_token = uuid.uuid4().hex[:8]
         self.slots: list[_Slot] = []
         self.calls: dict[Any, _Call] = {}  # ObjectRef -> call
         self.committed: dict[int, CommitRecord] = {}
         self.failed: dict[int, str] = {}
+        # running sums over ``committed`` and ``failed``, so a progress update costs the same at any job size
+        self.rows_done = self.rows_failed = self.pairs_lost = 0
         self.retries: dict[int, int] = {}
         self.next_attempt: dict[int, int] = {}
         self.queue: deque[int] = deque()
@@ -190,7 +196,9 @@ class _JobRun:
             check_writable(spec.cache)  # an unusable cache root fails the job here, naming the root
         store = open_store(spec.store, create=True)
         store.claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, self.job_id)
-        self.committed = {s: r for s, r in store.commit_records(spec.epoch).items() if s < len(plan.shards)}
+        for shard, record in store.commit_records(spec.epoch).items():
+            if shard < len(plan.shards):
+                self.commit(shard, record)
         self.report.resumed_shards = len(self.committed)
         for shard, attempts in store.attempts(spec.epoch).items():
             self.next_attempt[shard] = max(attempts) + 1
@@ -291,7 +299,8 @@ class _JobRun:
         name = f"caesar-labeler-{self.job_id}-{self.run_token}-{index}-{generation}"
         if self.archive_ref is None:
             self.archive_ref = ray.put(self.archive)  # the planned archive, indices included, for every actor
-        handle = labeler_actor_class(self.spec, name=name).remote(self.spec, archive=self.archive_ref)
+        actor = labeler_actor_class(self.spec, name=name, actor_class=self.actor_class)
+        handle = actor.remote(self.spec, archive=self.archive_ref)
         self.report.actor_names.append(name)
         return _Slot(index, generation, name, handle, handle.ready.remote())
 
@@ -371,7 +380,7 @@ class _JobRun:
         except Exception as error:
             self.shard_failed(call, error)
             return
-        self.committed[call.shard] = result.record
+        self.commit(call.shard, result.record)
         if result.labeled:
             self.pairs_this_run += len(self.plan_pairs(call.shard))
             self.report.actor_seconds += result.seconds
@@ -386,18 +395,32 @@ class _JobRun:
         if kind == "actor":
             self.replace(call.slot, call.generation, reason)
         if kind == "deterministic":
-            self.failed[call.shard] = _short(reason, 500)
+            self.fail(call.shard, _short(reason, 500))
             self.emit()
             return
         retries = self.retries.get(call.shard, 0) + 1
         self.retries[call.shard] = retries
         if retries > self.spec.max_retries:
-            self.failed[call.shard] = _short(f"gave up after {retries} attempts: {reason}", 500)
+            self.fail(call.shard, _short(f"gave up after {retries} attempts: {reason}", 500))
             self.emit()
             return
         delay = _backoff_s(retries)
         log.warning("job %s: shard %d retry %d in %.1f s (%s)", self.job_id, call.shard, retries, delay, reason[:200])
         self.waiting[call.shard] = time.monotonic() + delay
+
+    def commit(self, shard: int, record: CommitRecord) -> None:
+        previous = self.committed.get(shard)
+        if previous is not None:
+            self.rows_done -= previous.rows
+            self.rows_failed -= previous.n_failed
+        self.committed[shard] = record
+        self.rows_done += record.rows
+        self.rows_failed += record.n_failed
+
+    def fail(self, shard: int, reason: str) -> None:
+        if shard not in self.failed:
+            self.pairs_lost += len(self.plan_pairs(shard))
+        self.failed[shard] = reason
 
     def plan_pairs(self, shard: int) -> tuple[Any, ...]:
         assert self.plan is not None
@@ -413,7 +436,7 @@ class _JobRun:
 
     def progress(self, state: JobState | None = None, error: str = "") -> JobProgress:
         plan_shards = len(self.plan.shards) if self.plan else 0
-        running = len({c.shard for c in self.calls.values()})
+        running = len({c.shard for c in self.calls.values()})  # bounded by the in-flight limit
         counts = ShardCounts(
             pending=max(0, plan_shards - len(self.committed) - len(self.failed) - running),
             running=running,
@@ -421,12 +444,10 @@ class _JobRun:
             failed=len(self.failed),
         )
         total = self.plan.num_pairs if self.plan else 0
-        done = sum(r.rows for r in self.committed.values())
-        failed_rows = sum(r.n_failed for r in self.committed.values())
+        done, failed_rows = self.rows_done, self.rows_failed
         elapsed = time.monotonic() - self.first_dispatch if self.first_dispatch else 0.0
         rate = self.pairs_this_run / elapsed if elapsed > 0 else 0.0
-        lost = sum(len(self.plan.shard(s).pairs) for s in self.failed) if self.plan else 0
-        remaining = max(0, total - done - lost)
+        remaining = max(0, total - done - self.pairs_lost)
         if state is None:
             state = "cancelling" if self.cancelling else "running"
         return JobProgress(

@@ -280,6 +280,11 @@ class LabelStore:
             raise StoreError(f"{self.uri}: epoch {epoch} was never claimed by a job; nothing to publish")
         records = self.commit_records(epoch)
         failed = {s: r for s, r in (failed_shards or {}).items() if s not in records}
+        current = self._read_record(MANIFEST_FILE.format(epoch=epoch), EpochManifest)
+        if current is not None and current.compacted_at is not None and not failed:
+            covered = {s for f in current.files for s in (f.shards or (f.shard,))}
+            if covered == set(records) and current.shards_planned == shards_planned:
+                return current  # a compacted epoch whose shards are all still there: already published
         files = tuple(
             ManifestFile(
                 path=r.file,
@@ -321,6 +326,9 @@ class LabelStore:
         if claim is None:
             return []
         keep = {r.file for r in self.commit_records(epoch).values()}
+        manifest = self._read_record(MANIFEST_FILE.format(epoch=epoch), EpochManifest)
+        if manifest is not None:  # compacted files, and retired shard files until remove_retired
+            keep |= {f.path for f in manifest.files} | set(manifest.retired_files)
         data_dir = DATA_DIR.format(teacher=claim.teacher_version, epoch=epoch)
         removed = []
         for rel in (f"{data_dir}/{f}" for f in objstore.list_files(self.location(data_dir))):
@@ -405,7 +413,8 @@ class StoreEpoch:
         """The rows of one unit (a StoreUnit or a plain (file, row group) pair, as a resumed trainer holds them);
         refuses a file of another schema version."""
         unit = StoreUnit(*unit)
-        if unit.file not in {f.path for f in self.manifest.files}:
+        # retired files: the shard files a compaction replaced, still readable by a reader that listed them
+        if unit.file not in {f.path for f in self.manifest.files} | set(self.manifest.retired_files):
             raise StoreError(f"{unit.file} is not listed in the manifest of epoch {self.epoch}")
         data = objstore.read_bytes(self.store.location(unit.file))  # shard files are small: one GET, retried
         parquet = pq.ParquetFile(pa.BufferReader(data))

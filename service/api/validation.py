@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from fastapi import Request
@@ -10,7 +11,9 @@ from fastapi.responses import JSONResponse
 from pipeline import objstore
 from schemas.jobs import JobSpec
 from service.settings import Settings, under_bucket_prefix
-from service.stores import PathNotAllowed, resolve_under
+from service.stores import PathNotAllowed, public_message, resolve_under
+
+log = logging.getLogger(__name__)
 
 
 class SpecError(ValueError):
@@ -81,8 +84,8 @@ def _resolve(roots: tuple[Path, ...], value: str, field: str, *, must_exist: boo
 def _bucket_uri(prefixes: tuple[str, ...], value: str, field: str) -> str:
     """A bucket URI allowed by the settings' prefixes (on whole path segments), without a trailing slash."""
     if not under_bucket_prefix(value, prefixes):
-        allowed = ", ".join(prefixes) or "none are configured"
-        raise SpecError(field, f"{field} {value!r} is not under an allowed bucket prefix ({allowed})")
+        log.info("refused %s %r: not under the bucket prefixes %s", field, value, list(prefixes))
+        raise SpecError(field, f"{field} {value!r} is not under a bucket prefix this service serves")
     return value.rstrip("/")
 
 
@@ -108,7 +111,9 @@ def _check_archive(spec: JobSpec, root: Path | str) -> None:
         elif not archive.sequences(spec.pairs.split):
             raise SpecError("pairs.split", f"the archive has no sequences of split {spec.pairs.split!r}")
     except (ArchiveError, OSError, objstore.ObjectStoreUnavailableError) as error:
-        raise SpecError("archive_root", f"cannot open {spec.dataset} archive {spec.archive_root!r}: {error}") from None
+        log.info("archive_root %r (%s) cannot be opened: %s", spec.archive_root, root, error)
+        reason = public_message(str(error), root, spec.archive_root)
+        raise SpecError("archive_root", f"cannot open {spec.dataset} archive {spec.archive_root!r}: {reason}") from None
     except ValueError as error:  # an unknown split name
         if isinstance(error, SpecError):
             raise

@@ -92,7 +92,7 @@ def refusal(client: TestClient, **change: Any) -> tuple[list[str], str]:
 
 def test_bucket_uris_outside_the_prefixes_or_unreadable_are_422(client: TestClient, bucket: str) -> None:
     loc, msg = refusal(client, archive_root=f"s3://{bucket}/lidar/kitti-private", store=f"s3://{bucket}/labels/r")
-    assert loc == ["body", "archive_root"] and "not under an allowed bucket prefix" in msg
+    assert loc == ["body", "archive_root"] and "not under a bucket prefix this service serves" in msg
     loc, msg = refusal(client, archive_root=f"s3://{bucket}/lidar/kitti", store=f"s3://{bucket}/elsewhere/r")
     assert loc == ["body", "store"] and f"s3://{bucket}/labels" in msg
     loc, msg = refusal(client, archive_root=f"s3://{bucket}/lidar/kitti", store=f"s3://{bucket}/labels")
@@ -115,4 +115,4 @@ def test_stats_of_a_store_in_a_bucket(client: TestClient, bucket: str) -> None:
     assert stats["pairs"] == 1 and stats["by_status"] == {"failed": 1}
     assert stats["failed_pairs"][0]["error"] == "unreadable scan: truncated"
     outside = client.get(f"/stores/s3://{bucket}/other/epochs/0/stats")
-    assert outside.status_code == 404 and "not under an allowed bucket prefix" in outside.text
+    assert outside.status_code == 404 and "not under a bucket prefix this service serves" in outside.text

@@ -121,7 +121,15 @@ def test_a_job_labels_every_pair_once_and_the_stats_count_them(client: httpx.Cli
     body = stats.json()
     assert body["pairs"] == 6 and sum(body["by_status"].values()) == 6 and body["teacher_versions"] == ["t0"]
     assert sum(b["total"] for b in body["by_distance"]) == 6
-    assert [b["bin"] for b in body["by_distance"]] == ["5-10", "10-20", "20-30", "30-40", "40-50", "out_of_range"]
+    assert [b["bin"] for b in body["by_distance"]] == [
+        "0-5",
+        "5-10",
+        "10-20",
+        "20-30",
+        "30-40",
+        "40-50",
+        "out_of_range",
+    ]
     assert body["failed_total"] == len(body["failed_pairs"]) == 6 - body["by_status"].get("ok", 0)
     assert client.get("/stores/e2e/a/epochs/1/stats").status_code == 404
 

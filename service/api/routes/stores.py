@@ -61,7 +61,7 @@ def get_epoch_stats(
     try:
         if objstore.is_remote(name):  # a store in a bucket, named by its URI (s3://bucket/labels/run1)
             if not under_bucket_prefix(name, context.settings.store_buckets):
-                raise PathNotAllowed(f"store {name!r} is not under an allowed bucket prefix")
+                raise PathNotAllowed(f"store {name!r} is not under a bucket prefix this service serves")
             return epoch_stats(name, name, epoch, limit)
         path = resolve_under(roots, name, must_exist=True, what="store")
         return epoch_stats(path, store_name(roots, path), epoch, limit)
