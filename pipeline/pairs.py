@@ -46,18 +46,33 @@ def evaluation_pairs(
     frames = index.frames
     pairs: list[ScanPair] = []
     for low, high in bins:
-        collected: list[ScanPair] = []
+        collected: list[tuple[int, int]] = []
         for i in range(len(frames)):
             d = rng.uniform(low, high)
-            dist = np.linalg.norm(positions[i + 1 :] - positions[i], axis=1)
-            beyond = np.flatnonzero(dist >= d)
-            if len(beyond) == 0:  # the sequence ends before moving d away
+            found = _first_at_least(positions, i, d)
+            if found is None:  # the sequence ends before moving d away
                 continue
-            j = i + int(beyond[0])  # the frame just before the first one at >= d (offset by the slice)
-            if j > i and low <= dist[j - i - 1] < high:
-                collected.append(with_ground_truth(index, int(frames[i]), int(frames[j])))
-        pairs.extend(collected[::keep_every])
+            j, before = found[0] - 1, found[1]  # the frame just before the first one at >= d, and its distance
+            if j > i and before is not None and low <= before < high:
+                collected.append((i, j))
+        pairs.extend(with_ground_truth(index, int(frames[i]), int(frames[j])) for i, j in collected[::keep_every])
     return pairs
+
+
+def _first_at_least(positions: np.ndarray, i: int, d: float) -> tuple[int, float | None] | None:
+    """The first frame k > i at distance >= d from frame i, with the distance of frame k - 1 (None when k - 1 is
+    i); None when there is none. Searched in windows that double, so a drive costs O(frames to reach d)."""
+    start, window = i + 1, 64
+    previous: float | None = None
+    while start < len(positions):
+        dist = np.linalg.norm(positions[start : start + window] - positions[i], axis=1)
+        beyond = np.flatnonzero(dist >= d)
+        if len(beyond):
+            k = int(beyond[0])
+            return start + k, float(dist[k - 1]) if k > 0 else previous
+        previous = float(dist[-1])
+        start, window = start + window, window * 2
+    return None
 
 
 def i_max_schedule(epoch: int, num_epochs: int, i_end: int) -> int:

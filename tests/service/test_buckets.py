@@ -94,7 +94,8 @@ def test_bucket_uris_outside_the_prefixes_or_unreadable_are_422(client: TestClie
     loc, msg = refusal(client, archive_root=f"s3://{bucket}/lidar/kitti-private", store=f"s3://{bucket}/labels/r")
     assert loc == ["body", "archive_root"] and "not under a bucket prefix this service serves" in msg
     loc, msg = refusal(client, archive_root=f"s3://{bucket}/lidar/kitti", store=f"s3://{bucket}/elsewhere/r")
-    assert loc == ["body", "store"] and f"s3://{bucket}/labels" in msg
+    assert loc == ["body", "store"] and f"s3://{bucket}/elsewhere/r" in msg
+    assert f"s3://{bucket}/labels" not in msg and f"s3://{bucket}/lidar" not in msg  # the allowed prefixes: log only
     loc, msg = refusal(client, archive_root=f"s3://{bucket}/lidar/kitti", store=f"s3://{bucket}/labels")
     assert loc == ["body", "store"] and "prefix itself" in msg
     loc, msg = refusal(client, archive_root="s3://no-such-bucket-z/lidar/kitti", store=f"s3://{bucket}/labels/r")
