@@ -4,12 +4,15 @@
    (``runs/synth/kitti`` when it exists, else sequence 08 of 70 frames generated into a temporary folder),
    run with 1 and then 2 labeler actors on a private local Ray of ``--cpus`` CPUs: pairs/s over the job's wall
    time (actor start-up included) and over the time inside actors, the 2-vs-1 scaling ratio, and the
-   orchestration overhead per shard: (wall time x actors - time inside actors) / shards.
+   orchestration overhead per shard: (wall time x actors - time inside actors) / shards, and where the wall time
+   goes: planning, each actor's start-up (creation to ready: process, imports, models), the labeling span, the
+   publish, the first shard of each actor against the later ones, the driver process's CPU time.
 2. Store bytes per correspondence of that job's epoch (all file bytes / labels).
 3. A store of ``--rows`` synthetic pairs (``--labels`` labels each, written with the store's own writer in
-   shards of 1000 rows), and the time of DuckDB statistics queries over its ``pairs`` view (median of 3).
+   shards of 1000 rows), and the time of DuckDB statistics queries over its ``pairs`` view (median of 3);
+   ``--rows 0`` leaves it out.
 
-    .venv/bin/python benchmarks/bench_workers.py [--pairs 16] [--cpus 2] [--rows 100000]
+    .venv/bin/python benchmarks/bench_workers.py [--pairs 16] [--cpus 2] [--rows 100000] [--json PATH]
 """
 
 from __future__ import annotations
@@ -17,11 +20,15 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from results import ResultFile, add_json_argument
 
 from schemas.jobs import JobSpec, PairSelection, TeacherSpec
 from schemas.label_store import rows_to_table
@@ -68,7 +75,9 @@ def labeling_job(root: Path, store: Path, n_pairs: int, workers: int) -> tuple[J
         epoch=workers,  # one epoch per pool size
         shard_size=2,
     )
+    cpu = time.process_time()
     report = execute_job(spec, f"bench-{workers}", num_workers=workers)
+    report.phase_seconds["driver_cpu"] = time.process_time() - cpu
     if report.progress.state != "succeeded":
         raise RuntimeError(f"benchmark job failed: {report.progress.error}")
     return spec, report
@@ -114,7 +123,9 @@ def main() -> None:
     parser.add_argument("--cpus", type=int, default=2)
     parser.add_argument("--rows", type=int, default=100_000)
     parser.add_argument("--labels", type=int, default=16, help="labels per synthetic pair")
+    add_json_argument(parser, "bench_workers")
     args = parser.parse_args()
+    result = ResultFile.start("bench_workers", vars(args))
 
     from workers.cluster import connect, shutdown
 
@@ -133,6 +144,7 @@ def main() -> None:
         finally:
             shutdown()
         rates = {}
+        phases = [phase_row(workers, report) for workers, report in reports.items()]
         for workers, report in reports.items():
             shards = sum(report.attempts.values())
             rates[workers] = args.pairs / report.wall_seconds
@@ -151,32 +163,67 @@ def main() -> None:
         for epoch in (1, 2):
             bpc = store_bytes_per_correspondence(store, epoch)
             table.append((f"store bytes per correspondence (epoch {epoch}, 5000 labels/pair)", f"{bpc:.2f}"))
-
-        start = time.perf_counter()
-        big = synthetic_store(tmp / "big", args.rows, args.labels)
-        write_s = time.perf_counter() - start
-        manifest = big.epoch(0).manifest
-        table.append((f"synthetic store: {args.rows} pairs written, s", f"{write_s:.1f}"))
-        table.append(("synthetic store: MB on disk", f"{manifest.bytes / 1e6:.1f}"))
-        con = big.connect()
-        [(count,)] = con.execute("SELECT count(*) FROM pairs").fetchall()
-        assert count == args.rows, count
-        for name, sql in QUERIES.items():
-            times = []
-            for _ in range(3):
-                start = time.perf_counter()
-                con.execute(sql).fetchall()
-                times.append(time.perf_counter() - start)
-            table.append((f"DuckDB {name}, ms", f"{1000 * statistics.median(times):.1f}"))
-        start = time.perf_counter()
-        con2 = big.connect()
-        con2.execute(QUERIES["count by status"]).fetchall()
-        table.append(
-            ("DuckDB connect (100 manifest files) + first query, ms", f"{1000 * (time.perf_counter() - start):.1f}")
-        )
+        if args.rows:
+            table += store_queries(tmp, args.rows, args.labels)
 
     table.append(("load average (1 min) at end", f"{os.getloadavg()[0]:.1f}"))
     print_table(table)
+    print()
+    for row in phases:
+        print("  ".join(f"{k}={v}" for k, v in row.items()))
+    result.write({"labeling": [{"measure": k, "value": v} for k, v in table], "phases": phases}, args.json)
+
+
+def phase_row(workers: int, report: JobReport) -> dict[str, object]:
+    """Where one job's wall time went (seconds; phases from the job's start, see the module docstring)."""
+    phases, ready = report.phase_seconds, sorted(report.actor_ready_seconds)
+    shard_times = [report.shard_seconds[s] for s in sorted(report.shard_seconds)]
+    first, later = shard_times[:workers], shard_times[workers:]  # each actor's first shard, then the rest
+    shards = len(shard_times)
+    dispatch = phases.get("first_dispatch", 0.0)
+    return {
+        "actors": workers,
+        "shards": shards,
+        "wall_s": round(report.wall_seconds, 2),
+        "planned_s": round(phases.get("planned", 0.0), 2),
+        "actor_ready_s": "/".join(f"{r:.2f}" for r in ready),
+        "first_dispatch_s": round(dispatch, 2),
+        "labeling_span_s": round(phases.get("labeled", 0.0) - dispatch, 2),
+        "publish_s": round(phases.get("published", 0.0) - phases.get("labeled", 0.0), 2),
+        "first_shard_s": round(statistics.mean(first), 2) if first else None,
+        "later_shard_median_s": round(statistics.median(later), 2) if later else None,
+        "driver_cpu_s": round(phases.get("driver_cpu", 0.0), 2),
+        "overhead_s_per_shard": round((report.wall_seconds * workers - report.actor_seconds) / shards, 2),
+        "start_up_s_per_shard": round(dispatch * workers / shards, 2),
+    }
+
+
+def store_queries(tmp: Path, rows: int, labels: int) -> list[tuple[str, str]]:
+    """The synthetic store of ``rows`` pairs: write time, size, DuckDB statistics (median of 3), connect."""
+    table: list[tuple[str, str]] = []
+    start = time.perf_counter()
+    big = synthetic_store(tmp / "big", rows, labels)
+    write_s = time.perf_counter() - start
+    manifest = big.epoch(0).manifest
+    table.append((f"synthetic store: {rows} pairs written, s", f"{write_s:.1f}"))
+    table.append(("synthetic store: MB on disk", f"{manifest.bytes / 1e6:.1f}"))
+    con = big.connect()
+    [(count,)] = con.execute("SELECT count(*) FROM pairs").fetchall()
+    assert count == rows, count
+    for name, sql in QUERIES.items():
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            con.execute(sql).fetchall()
+            times.append(time.perf_counter() - start)
+        table.append((f"DuckDB {name}, ms", f"{1000 * statistics.median(times):.1f}"))
+    start = time.perf_counter()
+    con2 = big.connect()
+    con2.execute(QUERIES["count by status"]).fetchall()
+    table.append(
+        ("DuckDB connect (100 manifest files) + first query, ms", f"{1000 * (time.perf_counter() - start):.1f}")
+    )
+    return table
 
 
 def print_table(table: list[tuple[str, str]]) -> None:

@@ -67,6 +67,11 @@ class JobReport:
     actor_seconds: float = 0.0  # time inside actors over the shards of this run
     wall_seconds: float = 0.0
     actor_names: list[str] = field(default_factory=list)
+    # where the wall time goes: seconds from the job's start to the end of each phase, and each actor's start-up
+    # (from its creation to ``ready()``: process, imports, models)
+    phase_seconds: dict[str, float] = field(default_factory=dict)  # "planned", "first_dispatch", "labeled", "published"
+    actor_ready_seconds: list[float] = field(default_factory=list)
+    shard_seconds: dict[int, float] = field(default_factory=dict)  # time inside the actor, per shard labeled
 
 
 def run_job(
@@ -114,6 +119,7 @@ class _Slot:
     name: str
     handle: Any
     ready_ref: Any  # ObjectRef of handle.ready(), None once ready
+    created: float = field(default_factory=time.monotonic)
     inflight: set[int] = field(default_factory=set)  # shard ids queued on this actor
 
     @property
@@ -170,12 +176,18 @@ class _JobRun:
 
     def execute(self) -> JobReport:
         start = time.monotonic()
+        phases = self.report.phase_seconds
         try:
             store, plan = self.prepare()
+            phases["planned"] = time.monotonic() - start
             if self.queue:
                 self.start_actors()
                 self.label(store, plan)
+            phases["labeled"] = time.monotonic() - start
+            if self.first_dispatch is not None:
+                phases["first_dispatch"] = self.first_dispatch - start
             self.finish(store, plan)
+            phases["published"] = time.monotonic() - start
         except Exception as error:  # a job-level failure: planning, the store, actors that cannot start
             if isinstance(error, _FatalJobError):
                 log.error("job %s failed: %s", self.job_id, error)
@@ -332,6 +344,7 @@ class _JobRun:
         try:
             ray.get(ref)
             slot.ready_ref = None
+            self.report.actor_ready_seconds.append(time.monotonic() - slot.created)
         except RayActorError as error:
             if error.actor_init_failed:  # the models cannot load (bad checkpoint, options): not transient
                 raise _FatalJobError(f"labeler actor failed to start: {_short(str(error))}") from None
@@ -384,6 +397,7 @@ class _JobRun:
         if result.labeled:
             self.pairs_this_run += len(self.plan_pairs(call.shard))
             self.report.actor_seconds += result.seconds
+            self.report.shard_seconds[call.shard] = result.seconds
             self.cache.hits += result.cache.hits
             self.cache.misses += result.cache.misses
             self.cache.replaced += result.cache.replaced
