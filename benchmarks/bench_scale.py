@@ -556,9 +556,11 @@ def part_store(args: argparse.Namespace) -> dict[str, Any]:
     from workers.compaction import compact_epoch
 
     work = Path(tempfile.mkdtemp(prefix="caesar-store-"))
+    (work / "stores").mkdir()
+    server = serve_in_thread(work, args.port)
     rows = []
     for n in args.rows:
-        store = synthetic_store(work / f"store-{n}", n, args.labels)
+        store = synthetic_store(work / "stores" / f"store-{n}", n, args.labels)
         for layout in ("shard files", "compacted"):
             if layout == "compacted":
                 start = time.perf_counter()
@@ -575,6 +577,11 @@ def part_store(args: argparse.Namespace) -> dict[str, Any]:
                 start = time.perf_counter()
                 stats = _compute(store, "bench", 0, 100)
                 times.append(time.perf_counter() - start)
+            # the REST route (its first answer per manifest is computed, later ones come from its cache) and the
+            # dashboard's store page: the page, the store list, then the statistics
+            stats_route = f"/stores/store-{n}/epochs/0/stats"
+            route_ms = timed_get(args.port, stats_route)
+            page_ms = sum(timed_get(args.port, path) for path in ("/ui", "/stores", stats_route))
             rows.append(
                 {
                     "rows": n,
@@ -583,11 +590,38 @@ def part_store(args: argparse.Namespace) -> dict[str, Any]:
                     "compact_s": round(compact_s, 1) if layout == "compacted" else None,
                     "connect_first_query_ms": round(1000 * first, 1),
                     "stats_ms": round(1000 * statistics.median(times), 1),
+                    "rest_stats_first_ms": round(route_ms, 1),
+                    "dashboard_store_page_ms": round(page_ms, 1),
                     "pairs_counted": stats.pairs,
                 }
             )
             print(rows[-1], flush=True)
+    server.should_exit = True
+    server.thread.join(timeout=30)
     return {"store_stats": rows}
+
+
+def serve_in_thread(work: Path, port: int) -> Any:
+    """The REST service on 127.0.0.1:``port`` over the stores under ``work/stores`` (a real uvicorn server)."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    settings = Settings(data_roots=(work,), store_roots=(work / "stores",), job_db=work / "jobs.duckdb", no_auth=True)
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), port=port, log_level="warning"))
+    server.thread = threading.Thread(target=server.run, daemon=True)
+    server.thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    return server
+
+
+def timed_get(port: int, path: str) -> float:
+    start = time.perf_counter()
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=120) as response:
+        response.read()
+    return 1000 * (time.perf_counter() - start)
 
 
 # ---- main --------------------------------------------------------------------------------------------------------
