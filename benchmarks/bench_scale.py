@@ -497,7 +497,6 @@ def part_plan(args: argparse.Namespace) -> dict[str, Any]:
 
 def part_cache(args: argparse.Namespace) -> dict[str, Any]:
     from pipeline.scan_cache import ScanCache, cache_stats, prune_cache, segmenter_hash
-    from pipeline.segmentation.base import make_segmenter
     from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
 
     work = Path(tempfile.mkdtemp(prefix="caesar-cache-"))
@@ -509,7 +508,12 @@ def part_cache(args: argparse.Namespace) -> dict[str, Any]:
 
     archive = open_archive("kitti", work / "archive" / "kitti")
     scans = [archive.load("00", int(f)) for f in archive.index("00").frames]
-    segmenter = make_segmenter("unet", device="cpu")
+    import torch
+
+    from pipeline.segmentation.unet import SegUNet, UNetConfig, UNetSegmenter
+
+    torch.manual_seed(0)
+    segmenter = UNetSegmenter(SegUNet(UNetConfig()).eval(), "cpu")  # random weights: an entry's size is the same
     rows = []
     for precision in ("float16", "float32"):
         root = work / f"cache-{precision}"
