@@ -3,7 +3,8 @@
 1. A labeling job ("nn" labeler, small random teacher) over evaluation pairs of a synthetic HDL-64E sequence
    (``runs/synth/kitti`` when it exists, else sequence 08 of 70 frames generated into a temporary folder),
    run with 1 and then 2 labeler actors on a private local Ray of ``--cpus`` CPUs: pairs/s over the job's wall
-   time (actor start-up included) and over the time inside actors, the 2-vs-1 scaling ratio, and the
+   time (actor start-up included) and over the time inside actors, the 2-vs-1 scaling ratio (after a warm-up
+   job of one shard, so that neither pays the machine's first actor start), and the
    orchestration overhead per shard: (wall time x actors - time inside actors) / shards, and where the wall time
    goes: planning, each actor's start-up (creation to ready: process, imports, models), the labeling span, the
    publish, the first shard of each actor against the later ones, the driver process's CPU time.
@@ -64,7 +65,9 @@ def archive_root(tmp: Path) -> Path:
     return tmp / "kitti"
 
 
-def labeling_job(root: Path, store: Path, n_pairs: int, workers: int) -> tuple[JobSpec, JobReport]:
+def labeling_job(
+    root: Path, store: Path, n_pairs: int, workers: int, epoch: int | None = None
+) -> tuple[JobSpec, JobReport]:
     spec = JobSpec(
         dataset="kitti",
         archive_root=str(root),
@@ -72,7 +75,7 @@ def labeling_job(root: Path, store: Path, n_pairs: int, workers: int) -> tuple[J
         teacher=TeacherSpec(version="t0", small=True),
         labeler="nn",
         store=str(store),
-        epoch=workers,  # one epoch per pool size
+        epoch=workers if epoch is None else epoch,  # one epoch per pool size
         shard_size=2,
     )
     cpu = time.process_time()
@@ -138,6 +141,9 @@ def main() -> None:
         connect("local", num_cpus=args.cpus, object_store_memory=300 * 1024 * 1024)
         try:
             reports = {}
+            # a warm-up job of one shard first: the first actor process of a machine fills numba's kernel cache
+            # and the page cache, which would otherwise be charged to the 1-actor job alone
+            labeling_job(root, tmp / "store", 2, 1, epoch=0)
             for workers in (1, 2):
                 _, reports[workers] = labeling_job(root, tmp / "store", args.pairs, workers)
             store = open_store(str(tmp / "store"))
@@ -160,6 +166,8 @@ def main() -> None:
                 (f"{workers} worker(s): orchestration overhead per shard, s", f"{overhead:.2f}"),
             ]
         table.append(("scaling 2 vs 1 worker (wall-time pairs/s)", f"{rates[2] / rates[1]:.2f}x"))
+        spans = {row["actors"]: float(str(row["labeling_span_s"])) for row in phases}
+        table.append(("scaling 2 vs 1 worker (labeling span: start-up left out)", f"{spans[1] / spans[2]:.2f}x"))
         for epoch in (1, 2):
             bpc = store_bytes_per_correspondence(store, epoch)
             table.append((f"store bytes per correspondence (epoch {epoch}, 5000 labels/pair)", f"{bpc:.2f}"))
