@@ -193,12 +193,14 @@ def child(args: argparse.Namespace) -> int:
             marks.setdefault("planned", now)  # the first update comes once the plan and the resume scan are done
             if progress.shards.committed > report_resumed(progress, marks):
                 marks.setdefault("first_commit", now)
-            if progress.shards.committed == progress.shards.total:
-                marks.setdefault("all_committed", now)  # what follows is publishing
+            if progress.shards.committed == progress.shards.total and "all_committed" not in marks:
+                marks["all_committed"] = now  # what follows is publishing
+                labeling_peak["mb"] = rss.peak_mb
             if on_progress is not None:
                 on_progress(progress)
 
         rss = _RssSampler()
+        labeling_peak = {"mb": 0.0}
         cpu, start = time.process_time(), time.monotonic()
         report = execute_job(spec, job_id, both, should_cancel, num_workers=args.nodes, actor_class=InstantShardLabeler)
         end = time.monotonic()
@@ -213,6 +215,7 @@ def child(args: argparse.Namespace) -> int:
             driver_cpu_s=time.process_time() - cpu,
             rss_start_mb=rss.start_mb,
             rss_peak_mb=rss.peak_mb,
+            rss_labeling_peak_mb=labeling_peak["mb"] or rss.peak_mb,
             actor_s=report.actor_seconds,
             publish_s=end - last[0],
             startup_s=first[0] - start,
@@ -397,6 +400,7 @@ def part_jobs(args: argparse.Namespace) -> dict[str, Any]:
             if figures["state"] != "succeeded":
                 raise RuntimeError(f"job of {shards} shards: {figures}")
             figures |= store_figures(Path(spec.store), epoch, shards, figures["actor_s"])
+            rss_start = figures["rss_start_mb"]
             rows.append(
                 {
                     "shards": shards,
@@ -409,7 +413,8 @@ def part_jobs(args: argparse.Namespace) -> dict[str, Any]:
                     "commit_ms_per_shard": round(figures["commit_ms_per_shard"], 1),
                     "publish_s": round(figures["publish_s"], 2),
                     "driver_rss_start_mb": round(figures["rss_start_mb"]),
-                    "driver_rss_growth_mb": round(figures["rss_peak_mb"] - figures["rss_start_mb"], 1),
+                    "driver_rss_growth_labeling_mb": round(figures["rss_labeling_peak_mb"] - rss_start, 1),
+                    "driver_rss_growth_mb": round(figures["rss_peak_mb"] - rss_start, 1),
                     "manifest_kb": round(figures["manifest_kb"], 1),
                     "commit_log_files": figures["commit_log_files"],
                     "commit_log_kb": round(figures["commit_log_kb"]),

@@ -154,7 +154,7 @@ class _JobRun:
         self.run_token = uuid.uuid4().hex[:8]
         self.slots: list[_Slot] = []
         self.calls: dict[Any, _Call] = {}  # ObjectRef -> call
-        self.committed: dict[int, CommitRecord] = {}
+        self.committed: dict[int, tuple[int, int]] = {}  # shard -> (rows, failed rows) of its commit record
         self.failed: dict[int, str] = {}
         # running sums over ``committed`` and ``failed``, so a progress update costs the same at any job size
         self.rows_done = self.rows_failed = self.pairs_lost = 0
@@ -425,9 +425,9 @@ class _JobRun:
     def commit(self, shard: int, record: CommitRecord) -> None:
         previous = self.committed.get(shard)
         if previous is not None:
-            self.rows_done -= previous.rows
-            self.rows_failed -= previous.n_failed
-        self.committed[shard] = record
+            self.rows_done -= previous[0]
+            self.rows_failed -= previous[1]
+        self.committed[shard] = (record.rows, record.n_failed)  # not the record: the driver's memory stays small
         self.rows_done += record.rows
         self.rows_failed += record.n_failed
 
