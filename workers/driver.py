@@ -67,6 +67,11 @@ class JobReport:
     actor_seconds: float = 0.0  # time inside actors over the shards of this run
     wall_seconds: float = 0.0
     actor_names: list[str] = field(default_factory=list)
+    # where the wall time goes: seconds from the job's start to the end of each phase, and each actor's start-up
+    # (from its creation to ``ready()``: process, imports, models)
+    phase_seconds: dict[str, float] = field(default_factory=dict)  # "planned", "first_dispatch", "labeled", "published"
+    actor_ready_seconds: list[float] = field(default_factory=list)
+    shard_seconds: dict[int, float] = field(default_factory=dict)  # time inside the actor, per shard labeled
 
 
 def run_job(
@@ -86,13 +91,16 @@ def execute_job(
     on_progress: Callable[[JobProgress], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     num_workers: int | None = None,
+    actor_class: type | None = None,
 ) -> JobReport:
-    """``run_job`` with the driver's report (pool size, in-flight maximum, attempts, time inside actors)."""
+    """``run_job`` with the driver's report (pool size, in-flight maximum, attempts, time inside actors).
+
+    ``actor_class``: a ``workers.actors.ShardLabeler`` subclass to run as the labeler actors (benchmarks)."""
     import ray
 
     if not ray.is_initialized():
         raise RuntimeError("Ray is not connected: call workers.cluster.connect(...) before running a job")
-    run = _JobRun(spec, job_id, on_progress, should_cancel or (lambda: False), num_workers)
+    run = _JobRun(spec, job_id, on_progress, should_cancel or (lambda: False), num_workers, actor_class)
     try:
         return run.execute()
     finally:
@@ -111,6 +119,7 @@ class _Slot:
     name: str
     handle: Any
     ready_ref: Any  # ObjectRef of handle.ready(), None once ready
+    created: float = field(default_factory=time.monotonic)
     inflight: set[int] = field(default_factory=set)  # shard ids queued on this actor
 
     @property
@@ -138,14 +147,17 @@ class _JobRun:
         on_progress: Callable[[JobProgress], None] | None,
         should_cancel: Callable[[], bool],
         num_workers: int | None,
+        actor_class: type | None = None,
     ) -> None:
         self.spec, self.job_id, self.on_progress, self.should_cancel = spec, job_id, on_progress, should_cancel
-        self.num_workers_requested = num_workers
+        self.num_workers_requested, self.actor_class = num_workers, actor_class
         self.run_token = uuid.uuid4().hex[:8]
         self.slots: list[_Slot] = []
         self.calls: dict[Any, _Call] = {}  # ObjectRef -> call
-        self.committed: dict[int, CommitRecord] = {}
+        self.committed: dict[int, tuple[int, int]] = {}  # shard -> (rows, failed rows) of its commit record
         self.failed: dict[int, str] = {}
+        # running sums over ``committed`` and ``failed``, so a progress update costs the same at any job size
+        self.rows_done = self.rows_failed = self.pairs_lost = 0
         self.retries: dict[int, int] = {}
         self.next_attempt: dict[int, int] = {}
         self.queue: deque[int] = deque()
@@ -164,12 +176,18 @@ class _JobRun:
 
     def execute(self) -> JobReport:
         start = time.monotonic()
+        phases = self.report.phase_seconds
         try:
             store, plan = self.prepare()
+            phases["planned"] = time.monotonic() - start
             if self.queue:
                 self.start_actors()
                 self.label(store, plan)
+            phases["labeled"] = time.monotonic() - start
+            if self.first_dispatch is not None:
+                phases["first_dispatch"] = self.first_dispatch - start
             self.finish(store, plan)
+            phases["published"] = time.monotonic() - start
         except Exception as error:  # a job-level failure: planning, the store, actors that cannot start
             if isinstance(error, _FatalJobError):
                 log.error("job %s failed: %s", self.job_id, error)
@@ -190,7 +208,9 @@ class _JobRun:
             check_writable(spec.cache)  # an unusable cache root fails the job here, naming the root
         store = open_store(spec.store, create=True)
         store.claim_epoch(spec.epoch, spec.teacher.version, plan.fingerprint, self.job_id)
-        self.committed = {s: r for s, r in store.commit_records(spec.epoch).items() if s < len(plan.shards)}
+        for shard, record in store.commit_records(spec.epoch).items():
+            if shard < len(plan.shards):
+                self.commit(shard, record)
         self.report.resumed_shards = len(self.committed)
         for shard, attempts in store.attempts(spec.epoch).items():
             self.next_attempt[shard] = max(attempts) + 1
@@ -291,7 +311,8 @@ class _JobRun:
         name = f"caesar-labeler-{self.job_id}-{self.run_token}-{index}-{generation}"
         if self.archive_ref is None:
             self.archive_ref = ray.put(self.archive)  # the planned archive, indices included, for every actor
-        handle = labeler_actor_class(self.spec, name=name).remote(self.spec, archive=self.archive_ref)
+        actor = labeler_actor_class(self.spec, name=name, actor_class=self.actor_class)
+        handle = actor.remote(self.spec, archive=self.archive_ref)
         self.report.actor_names.append(name)
         return _Slot(index, generation, name, handle, handle.ready.remote())
 
@@ -323,6 +344,7 @@ class _JobRun:
         try:
             ray.get(ref)
             slot.ready_ref = None
+            self.report.actor_ready_seconds.append(time.monotonic() - slot.created)
         except RayActorError as error:
             if error.actor_init_failed:  # the models cannot load (bad checkpoint, options): not transient
                 raise _FatalJobError(f"labeler actor failed to start: {_short(str(error))}") from None
@@ -371,10 +393,11 @@ class _JobRun:
         except Exception as error:
             self.shard_failed(call, error)
             return
-        self.committed[call.shard] = result.record
+        self.commit(call.shard, result.record)
         if result.labeled:
             self.pairs_this_run += len(self.plan_pairs(call.shard))
             self.report.actor_seconds += result.seconds
+            self.report.shard_seconds[call.shard] = result.seconds
             self.cache.hits += result.cache.hits
             self.cache.misses += result.cache.misses
             self.cache.replaced += result.cache.replaced
@@ -386,18 +409,32 @@ class _JobRun:
         if kind == "actor":
             self.replace(call.slot, call.generation, reason)
         if kind == "deterministic":
-            self.failed[call.shard] = _short(reason, 500)
+            self.fail(call.shard, _short(reason, 500))
             self.emit()
             return
         retries = self.retries.get(call.shard, 0) + 1
         self.retries[call.shard] = retries
         if retries > self.spec.max_retries:
-            self.failed[call.shard] = _short(f"gave up after {retries} attempts: {reason}", 500)
+            self.fail(call.shard, _short(f"gave up after {retries} attempts: {reason}", 500))
             self.emit()
             return
         delay = _backoff_s(retries)
         log.warning("job %s: shard %d retry %d in %.1f s (%s)", self.job_id, call.shard, retries, delay, reason[:200])
         self.waiting[call.shard] = time.monotonic() + delay
+
+    def commit(self, shard: int, record: CommitRecord) -> None:
+        previous = self.committed.get(shard)
+        if previous is not None:
+            self.rows_done -= previous[0]
+            self.rows_failed -= previous[1]
+        self.committed[shard] = (record.rows, record.n_failed)  # not the record: the driver's memory stays small
+        self.rows_done += record.rows
+        self.rows_failed += record.n_failed
+
+    def fail(self, shard: int, reason: str) -> None:
+        if shard not in self.failed:
+            self.pairs_lost += len(self.plan_pairs(shard))
+        self.failed[shard] = reason
 
     def plan_pairs(self, shard: int) -> tuple[Any, ...]:
         assert self.plan is not None
@@ -413,7 +450,7 @@ class _JobRun:
 
     def progress(self, state: JobState | None = None, error: str = "") -> JobProgress:
         plan_shards = len(self.plan.shards) if self.plan else 0
-        running = len({c.shard for c in self.calls.values()})
+        running = len({c.shard for c in self.calls.values()})  # bounded by the in-flight limit
         counts = ShardCounts(
             pending=max(0, plan_shards - len(self.committed) - len(self.failed) - running),
             running=running,
@@ -421,12 +458,10 @@ class _JobRun:
             failed=len(self.failed),
         )
         total = self.plan.num_pairs if self.plan else 0
-        done = sum(r.rows for r in self.committed.values())
-        failed_rows = sum(r.n_failed for r in self.committed.values())
+        done, failed_rows = self.rows_done, self.rows_failed
         elapsed = time.monotonic() - self.first_dispatch if self.first_dispatch else 0.0
         rate = self.pairs_this_run / elapsed if elapsed > 0 else 0.0
-        lost = sum(len(self.plan.shard(s).pairs) for s in self.failed) if self.plan else 0
-        remaining = max(0, total - done - lost)
+        remaining = max(0, total - done - self.pairs_lost)
         if state is None:
             state = "cancelling" if self.cancelling else "running"
         return JobProgress(
