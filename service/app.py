@@ -1,8 +1,9 @@
 """The REST service: ``create_app(settings)`` assembles the routers of ``service.api`` into one FastAPI app.
 
-One process owns the job table and drives the jobs (``service.jobs``); the driver joins Ray from inside this
-process (``workers.cluster.connect``), so run it with one uvicorn worker. Domain errors map to HTTP errors in
-the routers: a bad spec is a 422 naming the field, an unknown job a 404, cancelling a finished job a 409.
+One process owns the job table (``service.jobs``) and drives the jobs (``service.job_runner``); the driver joins
+Ray from inside this process (``workers.cluster.connect``), so run it with one uvicorn worker. Domain errors map
+to HTTP errors in the routers: a bad spec is a 422 naming the field, an unknown job a 404, cancelling a finished
+job a 409.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from service.api.errors import MethodNotAllowed
 from service.api.metrics import LatencyMiddleware, ServiceMetrics
 from service.api.routes import jobs, runs, stores, system, ui
 from service.api.validation import SpecError, spec_error_response
-from service.jobs import JobRunner, JobTable, RunJob
+from service.job_runner import JobRunner, RunJob
+from service.jobs import JobTable
 from service.settings import Settings
 
 

@@ -14,7 +14,8 @@ from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.api.metrics import ServiceMetrics
-from service.jobs import JobRunner, JobTable
+from service.job_runner import JobRunner
+from service.jobs import JobTable
 from service.settings import Settings
 
 

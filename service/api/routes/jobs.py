@@ -16,7 +16,8 @@ from pydantic import BaseModel, ConfigDict
 from schemas.jobs import JobProgress, JobSpec, JobState, ShardCounts
 from service.api.deps import Context, ServiceContext
 from service.api.validation import validate_spec
-from service.jobs import JobEvent, JobFinished, JobNotFound, JobRecord
+from service.job_runner import JobFinished
+from service.jobs import JobEvent, JobNotFound, JobRecord
 
 IDEMPOTENCY_KEY = r"^[A-Za-z0-9._:-]{1,200}$"
 
@@ -68,25 +69,21 @@ class EventList(BaseModel):
     events: list[EventPublic]
 
 
+# what GET /jobs/{id} shows of the driver's progress (the job's state is the table's)
+PROGRESS_FIELDS = (JobPublic.model_fields.keys() & JobProgress.model_fields.keys()) - {"state"}
+
+
 def _public(context: ServiceContext, record: JobRecord) -> JobPublic:
     progress: JobProgress = context.runner.live_progress(record.id) or record.progress
+    if record.state not in ("running", "cancelling"):  # an ETA only while shards are still scheduled
+        progress = progress.model_copy(update={"eta_seconds": None})
     errors = [f"{e.at.isoformat()} {e.kind}: {e.message}" for e in context.table.recent_errors(record.id)]
     return JobPublic(
+        **progress.model_dump(include=PROGRESS_FIELDS),
         id=record.id,
         idempotency_key=record.idempotency_key,
         state=record.state,
         spec=record.spec,
-        shards=progress.shards,
-        pairs_total=progress.pairs_total,
-        pairs_done=progress.pairs_done,
-        pairs_failed=progress.pairs_failed,
-        pairs_per_second=progress.pairs_per_second,
-        eta_seconds=progress.eta_seconds if record.state in ("running", "cancelling") else None,
-        cache_hits=progress.cache_hits,
-        cache_misses=progress.cache_misses,
-        cache_replaced=progress.cache_replaced,
-        pairs_below_confidence=progress.pairs_below_confidence,
-        error=progress.error,
         errors=errors,
         cancel_requested=record.cancel_requested,
         attempts=record.attempts,
