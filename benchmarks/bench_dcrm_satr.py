@@ -32,11 +32,11 @@ from pipeline.labeler.dcrm import (
     DcrmConfig,
     average_rank_gt,
     candidate_scores,
+    candidate_sets,
     cloud_cues,
     geometric_saliency,
     inlier_ratio,
     pair_cues,
-    run_dcrm,
 )
 from pipeline.labeler.inputs import CloudInput, PairInput
 from pipeline.labeler.knn import feature_topk
@@ -153,10 +153,12 @@ def main() -> None:
         candidate_scores(cues.target, cues.source, backward_candidates)
 
     rows.append(("scoring c of all candidates, both directions", median_seconds(scoring, args.repeats)))
-    rows.append(("DCRM pass (cues cached)", median_seconds(lambda: run_dcrm(src, tgt, cues, config), args.repeats)))
+    rows.append(
+        ("DCRM pass (cues cached)", median_seconds(lambda: candidate_sets(src, tgt, cues, config), args.repeats))
+    )
 
     def full_dcrm() -> None:
-        run_dcrm(src, tgt, pair_cues(pair, config), config)
+        candidate_sets(src, tgt, pair_cues(pair, config), config)
 
     rows.append(("DCRM total (cues + pass)", median_seconds(full_dcrm, args.repeats)))
     assert cloud_cues(pair.source, config).saliency is not None
@@ -185,7 +187,7 @@ def main() -> None:
 
     # what the stand-in teacher gives, before and after SATR (monitoring with the ground truth)
     (after,) = result.pairs
-    before = run_dcrm(src, tgt, cues, config)
+    before = candidate_sets(src, tgt, cues, config)
     positions = (pair.source.positions, pair.target.positions)
     print(
         f"AR {after.ar_before:.3f} -> {after.ar_after:.3f}; AR_gt "

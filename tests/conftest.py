@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -47,6 +48,19 @@ def koide_folder(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) ->
     rows = [T_target_source[:3].ravel(), np.eye(4)[:3].ravel()]
     (folder / "poses.txt").write_text("".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows))
     return folder
+
+
+@pytest.fixture(scope="session")
+def koide_pair(shared_data: Path) -> tuple[Any, Any, Any]:
+    """The real HDL-32E pair: source points (N, 3), target points (M, 3) and T_target_source (4, 4)."""
+    import numpy as np
+
+    from pipeline.archives.formats import read_ply
+
+    folder = shared_data / "hdl32e_pair_koide" / "small_gicp"
+    source, _ = read_ply(folder / "source.ply")
+    target, _ = read_ply(folder / "target.ply")
+    return source, target, np.loadtxt(folder / "T_target_source.txt")
 
 
 @pytest.fixture(scope="session")

@@ -6,21 +6,23 @@ student's (``pipeline.student.spd.SpdConfig``). The plain feature-NN baseline is
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.labeler import satr
 from pipeline.labeler.base import register_labeler
-from pipeline.labeler.dcrm import DcrmConfig, PairCues, pair_cues
-from pipeline.labeler.inputs import CloudInput, PairInput, raw_index
+from pipeline.labeler.dcrm import DcrmConfig, DcrmResult, PairCues, candidate_sets, pair_cues
+from pipeline.labeler.inputs import PairInput, raw_index
 from pipeline.labeler.knn import feature_topk
 from pipeline.labeler.rls import RlsConfig, RlsResult, reliable_label_selection
-from pipeline.labeler.satr import SatrConfig, SatrPairResult, refine_batch
+from pipeline.labeler.satr import SatrConfig, SatrDraws
 from pipeline.labeler.sc2pcr import DegenerateCorrespondences, Sc2PcrConfig, sc2pcr
+from pipeline.labeler.timing import StageTimes
 from schemas.labels import PairLabels
 
 
@@ -85,6 +87,58 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 scores' (not a row of the paper): uniform c, which separates DCRM's scoring from its reselection among the top K."""
 
 
+@dataclass(frozen=True, eq=False)
+class Described:
+    """The pairs of a batch that can be labeled, on the teacher's features, and the failed rows of the others."""
+
+    pairs: tuple[PairInput, ...]
+    failures: tuple[PairLabels | None, ...]  # per input pair: why it cannot be labeled; None: it is in ``pairs``
+
+    def rows(self, labeled: Sequence[PairLabels]) -> list[PairLabels]:
+        """One row per input pair, in their order: the failures and ``labeled`` (one per pair of ``pairs``)."""
+        labels = iter(labeled)
+        return [failure if failure is not None else next(labels) for failure in self.failures]
+
+
+@dataclass(frozen=True, eq=False)
+class CandidateSets:
+    """DCRM on the teacher's features of every pair, over SATR's query sample when SATR runs."""
+
+    results: tuple[DcrmResult, ...]
+    draws: SatrDraws | None  # what SATR drew before these (its adapter's seed, the query sample); None: SATR off
+
+
+@dataclass(frozen=True, eq=False)
+class Reselection:
+    """One pair's final DCRM over every voxel, which gives the proposals C_tilde, and the features it ran on."""
+
+    features_src: torch.Tensor  # (M, d_geo) unit rows: the teacher's, or SATR's refined ones
+    features_tgt: torch.Tensor  # (N, d_geo)
+    dcrm: DcrmResult
+    ar_before: float  # AR on the teacher's features
+    ar_after: float  # AR of this pass (== ar_before when SATR is off)
+    satr_iterations: int  # M-steps of the batch's SATR (0 when off)
+
+
+@dataclass(frozen=True, eq=False)
+class Selection:
+    """A pair's labels as voxel rows, with the pose estimated from them."""
+
+    src_rows: torch.Tensor  # (L,) int64
+    tgt_rows: torch.Tensor  # (L,) int64
+    weights: torch.Tensor  # (L,) label confidence c
+    T_target_source: np.ndarray  # (4, 4) float64
+    pose_score: float
+    n_proposals: int
+    n_consensus: int = 0
+    pose_margin: float = float("nan")
+
+    @classmethod
+    def of_rls(cls, rls: RlsResult, n_proposals: int) -> Selection:
+        return cls(rls.src_rows, rls.tgt_rows, rls.weights, rls.T_target_source.cpu().numpy(), rls.pose_score,
+                   n_proposals, rls.n_consensus, rls.margin)  # fmt: skip
+
+
 def _mutual_rows(
     features_src: torch.Tensor,
     features_tgt: torch.Tensor,
@@ -115,36 +169,38 @@ def _nearest(
     return found
 
 
-def _labels(
-    source: CloudInput,
-    target: CloudInput,
-    src_rows: torch.Tensor,
-    tgt_rows: torch.Tensor,
-    weights: torch.Tensor,
-    T: np.ndarray,
-    pose_score: float,
-    spd: torch.Tensor,
-    **fields: Any,
-) -> PairLabels:
-    """PairLabels from voxel rows; ``spd`` (L,) marks the labels that are SPD targets."""
-    w = weights.detach().float().clamp(0, 1).cpu().numpy().astype(np.float32)
-    spd_np = spd.cpu().numpy()
+def _labels(pair: PairInput, selection: Selection, spd: torch.Tensor, **fields: Any) -> PairLabels:
+    """PairLabels from a selection's voxel rows; ``spd`` (L,) marks the labels that are SPD targets."""
+    source, target, src_rows, tgt_rows = pair.source, pair.target, selection.src_rows, selection.tgt_rows
+    w = selection.weights.detach().float().clamp(0, 1).cpu().numpy().astype(np.float32)
     return PairLabels(
         status="ok",
         source_index=raw_index(source, src_rows),
         target_index=raw_index(target, tgt_rows),
         weights=w,
-        T_target_source=T,
-        pose_score=pose_score,
+        T_target_source=selection.T_target_source,
+        pose_score=selection.pose_score,
         spd_source_index=raw_index(source, src_rows[spd]),
         spd_target_index=raw_index(target, tgt_rows[spd]),
-        spd_weights=w[spd_np],
+        spd_weights=w[spd.cpu().numpy()],
+        n_proposals=selection.n_proposals,
+        n_consensus=selection.n_consensus,
+        pose_margin=selection.pose_margin,
         **fields,
     )
 
 
+def describe(batch: Sequence[PairInput]) -> Described:
+    """The pairs with enough voxels to label; the others fail with the reason."""
+    reasons = [pair.too_small() for pair in batch]
+    return Described(
+        pairs=tuple(pair for pair, reason in zip(batch, reasons, strict=True) if not reason),
+        failures=tuple(PairLabels.failed(reason) if reason else None for reason in reasons),
+    )
+
+
 class CaesarLabeler:
-    """DCRM on the teacher's features, SATR per batch, RLS per pair; one PairLabels per input pair."""
+    """DCRM on the teacher's features, SATR per batch, the final reselection and RLS per pair."""
 
     needs_semantics = True
 
@@ -154,65 +210,110 @@ class CaesarLabeler:
         self.dcrm_config = dcrm
 
     def label_batch(self, batch: Sequence[PairInput]) -> list[PairLabels]:
-        results: list[PairLabels | None] = [None] * len(batch)
-        valid = []
-        for i, pair in enumerate(batch):
-            reason = pair.too_small()
-            if reason:
-                results[i] = PairLabels.failed(reason)
-            else:
-                valid.append(i)
-        if valid:
-            generator = torch.Generator().manual_seed(self.config.seed)
-            start = time.perf_counter()
-            cues = [pair_cues(batch[i], self.dcrm_config) for i in valid]
-            cue_seconds = (time.perf_counter() - start) / len(valid)
-            satr = refine_batch([batch[i] for i in valid], self.config.satr, self.dcrm_config, generator, cues)
-            # DCRM's cost is the cues and the pass that gives C_tilde; SATR's is its EM loop (shared by the batch)
-            dcrm_seconds = cue_seconds + satr.seconds("dcrm") / len(valid)
-            satr_seconds = (satr.seconds("satr_e_step") + satr.seconds("satr_m_step")) / len(valid)
-            for i, pair_cue, refined in zip(valid, cues, satr.pairs, strict=True):
-                timings = (("dcrm", dcrm_seconds), ("satr", satr_seconds))
-                results[i] = self._select(batch[i], pair_cue, refined, satr.iterations, timings, generator)
-        return [r for r in results if r is not None]
+        described = describe(batch)  # the teacher's features of the pairs large enough to label
+        if not described.pairs:
+            return described.rows([])
+        pairs, times = described.pairs, StageTimes()
+        generator = torch.Generator().manual_seed(self.config.seed)
+        with times.timed("dcrm"):  # semantics and saliency (from the scan cache): DCRM's per-cloud cues
+            cues = tuple(pair_cues(pair, self.dcrm_config) for pair in pairs)
+        with times.timed("dcrm"):  # DCRM's candidate sets and scores on the teacher's features
+            candidates = self._candidate_sets(pairs, cues, generator)
+        with times.timed("satr"):  # SATR's refinement of the features, None when SATR is off
+            refinement = self._refinement(pairs, cues, candidates, generator)
+        with times.timed("dcrm"):  # the final reselection over every voxel: the proposals C_tilde
+            final = self._final_reselection(pairs, cues, candidates, refinement)
+        shared = times.totals(len(pairs))  # the batch's stages, a share per pair
+        # RLS and the rows, pair by pair
+        labeled = [self._label_pair(*inputs, shared, generator) for inputs in zip(pairs, cues, final, strict=True)]
+        return described.rows(labeled)
 
-    def _select(
+    def _candidate_sets(
+        self, pairs: Sequence[PairInput], cues: Sequence[PairCues], generator: torch.Generator
+    ) -> CandidateSets:
+        """Over every voxel; with SATR, over the query sample its E-steps compare, drawn after the adapter's seed
+        (Algorithm 1's order of draws)."""
+        draws = satr.draw(pairs, self.config.satr, generator) if self.config.satr.enabled else None
+        queries = draws.queries if draws is not None else (None,) * len(pairs)
+        results = tuple(
+            candidate_sets(pair.source.features, pair.target.features, cue, self.dcrm_config, rows)
+            for pair, cue, rows in zip(pairs, cues, queries, strict=True)
+        )
+        return CandidateSets(results, draws)
+
+    def _refinement(
+        self,
+        pairs: Sequence[PairInput],
+        cues: Sequence[PairCues],
+        candidates: CandidateSets,
+        generator: torch.Generator,
+    ) -> satr.Refinement | None:
+        if candidates.draws is None:
+            return None
+        return satr.refine(pairs, cues, candidates.results, candidates.draws, self.config.satr, self.dcrm_config,
+                           generator)  # fmt: skip
+
+    def _final_reselection(
+        self,
+        pairs: Sequence[PairInput],
+        cues: Sequence[PairCues],
+        candidates: CandidateSets,
+        refinement: satr.Refinement | None,
+    ) -> tuple[Reselection, ...]:
+        """Without SATR, the candidate sets are over every voxel already."""
+        if refinement is None or candidates.draws is None:
+            return tuple(
+                Reselection(
+                    pair.source.features, pair.target.features, result, result.average_rank, result.average_rank, 0
+                )
+                for pair, result in zip(pairs, candidates.results, strict=True)
+            )
+        final = satr.final_pass(refinement, cues, candidates.draws.queries, self.dcrm_config)
+        return tuple(
+            Reselection(*features, result, teacher.average_rank, result.average_rank, refinement.iterations)
+            for features, result, teacher in zip(refinement.features, final, candidates.results, strict=True)
+        )
+
+    def _label_pair(
         self,
         pair: PairInput,
         cues: PairCues,
-        refined: SatrPairResult,
-        iterations: int,
-        timings: tuple[tuple[str, float], ...],
+        final: Reselection,
+        shared: tuple[tuple[str, float], ...],
         generator: torch.Generator,
     ) -> PairLabels:
-        cfg = self.config
-        src, tgt, scores = refined.dcrm.proposals()  # C_tilde with c
-        start = time.perf_counter()
-        common = {"n_proposals": len(src), "ar_before": refined.ar_before, "ar_after": refined.ar_after,
-                  "satr_iterations": iterations}  # fmt: skip
+        """RLS on C_tilde (the top M by c without it), then the rows with their SPD targets."""
+        times, stage = StageTimes(), "rls" if self.config.use_rls else "select"
         try:
-            if cfg.use_rls:
-                rls = reliable_label_selection(
-                    pair.source.positions, pair.target.positions, src, tgt, scores, cues.score, cfg.rls, generator
-                )
-                rows_src, rows_tgt, weights = rls.src_rows, rls.tgt_rows, rls.weights
-                T, pose_score = rls.T_target_source.cpu().numpy(), rls.pose_score
-                common |= {"n_consensus": rls.n_consensus, "pose_margin": rls.margin}
-            else:
-                order = torch.argsort(scores, descending=True, stable=True)[: cfg.rls.num_labels]
-                rows_src, rows_tgt, weights = src[order], tgt[order], scores[order]
-                fit = sc2pcr(pair.source.positions[src], pair.target.positions[tgt], cfg.rls.sc2, generator=generator)
-                T, pose_score = fit.T_target_source.cpu().numpy(), float(fit.n_inliers)
+            with times.timed(stage):
+                selection = self._select(pair, cues, final, generator)
         except DegenerateCorrespondences as error:
-            return PairLabels.failed(f"degenerate geometry: {error}", timings)
-        # the final pass searched every voxel on these features: its first candidates are the nearest neighbours
-        final = refined.dcrm
-        nearest = (final.forward.nearest(len(refined.features_src)), final.backward.nearest(len(refined.features_tgt)))
-        spd = _mutual_rows(refined.features_src, refined.features_tgt, rows_src, rows_tgt, *nearest)
-        stage = "rls" if cfg.use_rls else "select"
-        timings = (*timings, (stage, time.perf_counter() - start))
-        return _labels(pair.source, pair.target, rows_src, rows_tgt, weights, T, pose_score, spd,
-                       timings=timings, **common)  # fmt: skip
+            return PairLabels.failed(f"degenerate geometry: {error}", shared)
+        with times.timed(stage):
+            spd = _spd_targets(final, selection)
+        return _labels(pair, selection, spd, ar_before=final.ar_before, ar_after=final.ar_after,
+                       satr_iterations=final.satr_iterations, timings=shared + times.totals())  # fmt: skip
+
+    def _select(self, pair: PairInput, cues: PairCues, final: Reselection, generator: torch.Generator) -> Selection:
+        cfg = self.config
+        src, tgt, scores = final.dcrm.proposals()  # C_tilde with c
+        positions_src, positions_tgt = pair.source.positions, pair.target.positions
+        if cfg.use_rls:
+            rls = reliable_label_selection(positions_src, positions_tgt, src, tgt, scores, cues.score, cfg.rls,
+                                           generator)  # fmt: skip
+            return Selection.of_rls(rls, len(src))
+        order = torch.argsort(scores, descending=True, stable=True)[: cfg.rls.num_labels]
+        fit = sc2pcr(positions_src[src], positions_tgt[tgt], cfg.rls.sc2, generator=generator)
+        return Selection(src[order], tgt[order], scores[order], fit.T_target_source.cpu().numpy(),
+                         float(fit.n_inliers), len(src))  # fmt: skip
+
+
+def _spd_targets(final: Reselection, selection: Selection) -> torch.Tensor:
+    """(L,) bool: the labels that are mutual feature nearest neighbours on the final features (SPD's targets). The
+    final pass searched every voxel on them: its first candidates are the nearest neighbours."""
+    dcrm = final.dcrm
+    nearest = (dcrm.forward.nearest(len(final.features_src)), dcrm.backward.nearest(len(final.features_tgt)))
+    return _mutual_rows(final.features_src, final.features_tgt, selection.src_rows, selection.tgt_rows, *nearest)
 
 
 class EyocLabeler:
@@ -238,7 +339,23 @@ class EyocLabeler:
         reason = pair.too_small()
         if reason:
             return PairLabels.failed(reason)
-        start = time.perf_counter()
+        times = StageTimes()
+        with times.timed("select"):
+            src, tgt, nearest = self._matches(pair)
+        try:
+            with times.timed("rls"):
+                rls: RlsResult = reliable_label_selection(pair.source.positions, pair.target.positions, src, tgt,
+                                                          torch.ones(len(src)), None, self.rls, generator)  # fmt: skip
+        except DegenerateCorrespondences as error:
+            return PairLabels.failed(f"degenerate geometry: {error}", times.totals())
+        with times.timed("rls"):
+            features = (pair.source.features, pair.target.features)
+            spd = _mutual_rows(*features, rls.src_rows, rls.tgt_rows, nearest_src=nearest)
+        return _labels(pair, Selection.of_rls(rls, len(src)), spd, timings=times.totals())
+
+    def _matches(self, pair: PairInput) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(source rows, target rows) of the feature NN matches that pass the spatial filter, and every source
+        voxel's feature NN (M,)."""
         src_feat, tgt_feat = pair.source.features, pair.target.features
         _, nn = feature_topk(src_feat, tgt_feat, 1)
         src = torch.arange(len(src_feat), device=src_feat.device)
@@ -246,26 +363,14 @@ class EyocLabeler:
         near = (pair.source.positions[src].norm(dim=1) <= self.config.max_range_m) & (
             pair.target.positions[tgt].norm(dim=1) <= self.config.max_range_m
         )
-        src, tgt = src[near], tgt[near]
-        matched = time.perf_counter()
-        try:
-            rls: RlsResult = reliable_label_selection(
-                pair.source.positions, pair.target.positions, src, tgt, torch.ones(len(src)), None, self.rls, generator
-            )
-        except DegenerateCorrespondences as error:
-            return PairLabels.failed(f"degenerate geometry: {error}", (("select", matched - start),))
-        spd = _mutual_rows(src_feat, tgt_feat, rls.src_rows, rls.tgt_rows, nearest_src=nn[:, 0])
-        timings = (("select", matched - start), ("rls", time.perf_counter() - matched))
-        return _labels(pair.source, pair.target, rls.src_rows, rls.tgt_rows, rls.weights,
-                       rls.T_target_source.cpu().numpy(), rls.pose_score, spd, n_proposals=len(src),
-                       n_consensus=rls.n_consensus, pose_margin=rls.margin, timings=timings)  # fmt: skip
+        return src[near], tgt[near], nn[:, 0]
 
 
 @register_labeler("caesar", CaesarConfig)
-def _make_caesar(config: CaesarConfig) -> CaesarLabeler:
+def make_caesar(config: CaesarConfig) -> CaesarLabeler:
     return CaesarLabeler(config)
 
 
 @register_labeler("eyoc", EyocConfig)
-def _make_eyoc(config: EyocConfig) -> EyocLabeler:
+def make_eyoc(config: EyocConfig) -> EyocLabeler:
     return EyocLabeler(config)

@@ -3,7 +3,8 @@
 For every source voxel, the K nearest target voxels in (teacher) feature space form its candidate set S_i;
 each candidate is scored by c = s_geo * s_sem, the best one is kept (reselection instead of rejection), and a
 similarity threshold gives C_hat. The average rank AR of the kept candidates in their feature-space lists
-diagnoses how discriminative the feature space is. Both directions (P -> Q and Q -> P) are run.
+diagnoses how discriminative the feature space is. Both directions (P -> Q and Q -> P) are run: ``candidate_sets``
+gives both, ``reselect`` one.
 
 The per-cloud cues (geometric saliency rho, class probabilities with their entropies, unit semantic
 embeddings) depend on the geometry and the segmenter only, so they are computed once per cloud
@@ -204,11 +205,12 @@ def pair_score(
     ``CloudCues.embeddings`` must be unit rows (``cloud_cues`` makes them so).
     """
     score = torch.ones(len(src_rows), dtype=torch.float32, device=src_rows.device)
-    if source.saliency is not None and target.saliency is not None:
-        score = score * source.saliency[src_rows] * target.saliency[tgt_rows]
-    if source.probabilities is not None and target.probabilities is not None:
-        entropy_src = source.entropies if source.entropies is not None else entropy(source.probabilities)
-        entropy_tgt = target.entropies if target.entropies is not None else entropy(target.probabilities)
+    saliencies = _saliencies(source, target)
+    if saliencies is not None:
+        score = score * saliencies[0][src_rows] * saliencies[1][tgt_rows]
+    semantics = _semantic_inputs(source, target)
+    if semantics is not None:
+        prob_src, prob_tgt, entropy_src, entropy_tgt = semantics
         semantic = torch.empty_like(score)
         for first in range(0, len(src_rows), chunk):
             rows_p, rows_q = src_rows[first : first + chunk], tgt_rows[first : first + chunk]
@@ -217,11 +219,7 @@ def pair_score(
                 # unit embeddings: the cosine is a row-wise dot product
                 cosine = (source.embeddings[rows_p] * target.embeddings[rows_q]).sum(dim=1)
             semantic[first : first + chunk] = _semantic_factor(
-                source.probabilities[rows_p],
-                target.probabilities[rows_q],
-                entropy_src[rows_p],
-                entropy_tgt[rows_q],
-                cosine,
+                prob_src[rows_p], prob_tgt[rows_q], entropy_src[rows_p], entropy_tgt[rows_q], cosine
             )
         score = score * semantic
     return score
@@ -235,26 +233,41 @@ def candidate_scores(source: CloudCues, target: CloudCues, candidates: torch.Ten
     """
     num_queries, k = candidates.shape
     score = torch.ones((num_queries, k), dtype=torch.float32, device=candidates.device)
-    if source.saliency is not None and target.saliency is not None:
-        score = score * source.saliency[:, None] * target.saliency[candidates]
-    if source.probabilities is not None and target.probabilities is not None:
-        entropy_src = source.entropies if source.entropies is not None else entropy(source.probabilities)
-        entropy_tgt = target.entropies if target.entropies is not None else entropy(target.probabilities)
+    saliencies = _saliencies(source, target)
+    if saliencies is not None:
+        score = score * saliencies[0][:, None] * saliencies[1][candidates]
+    semantics = _semantic_inputs(source, target)
+    if semantics is not None:
+        prob_src, prob_tgt, entropy_src, entropy_tgt = semantics
         for first in range(0, num_queries, chunk):
             rows = slice(first, first + chunk)
             block = candidates[rows]  # (B, K)
             cosine = None
             if source.embeddings is not None and target.embeddings is not None:
                 cosine = torch.einsum("bd,bkd->bk", source.embeddings[rows], target.embeddings[block])
-            prob_p = source.probabilities[rows][:, None, :].expand(-1, k, -1)
-            score[rows] = score[rows] * _semantic_factor(
-                prob_p,
-                target.probabilities[block],
-                entropy_src[rows][:, None].expand(-1, k),
-                entropy_tgt[block],
-                cosine,
-            )
+            prob_p = prob_src[rows][:, None, :].expand(-1, k, -1)
+            entropy_p = entropy_src[rows][:, None].expand(-1, k)
+            score[rows] = score[rows] * _semantic_factor(prob_p, prob_tgt[block], entropy_p, entropy_tgt[block], cosine)
     return score
+
+
+def _saliencies(source: CloudCues, target: CloudCues) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """(rho of source, rho of target) when s_geo applies (both sides carry rho); None: the factor is 1."""
+    if source.saliency is None or target.saliency is None:
+        return None
+    return source.saliency, target.saliency
+
+
+def _semantic_inputs(
+    source: CloudCues, target: CloudCues
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """(probabilities, probabilities, entropies, entropies) of source and target when s_sem applies (both sides
+    carry F_sem), the entropies computed where the cues do not hold them; None: the factor is 1."""
+    if source.probabilities is None or target.probabilities is None:
+        return None
+    entropy_src = source.entropies if source.entropies is not None else entropy(source.probabilities)
+    entropy_tgt = target.entropies if target.entropies is not None else entropy(target.probabilities)
+    return source.probabilities, target.probabilities, entropy_src, entropy_tgt
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -389,19 +402,29 @@ def _choose(
     )
 
 
-def run_dcrm(
+def candidate_sets(
     features_src: torch.Tensor,
     features_tgt: torch.Tensor,
     cues: PairCues,
     config: DcrmConfig,
     query_rows: tuple[torch.Tensor, torch.Tensor] | None = None,
+    known: DcrmResult | None = None,
 ) -> DcrmResult:
-    """DCRM in both directions on the given features (teacher or refined, L2-normalised), cues precomputed.
+    """DCRM in both directions on the given features (teacher or refined, L2-normalised), cues precomputed: each
+    query's candidate set S_i (its top K in feature space), their c, and the candidate reselection keeps.
 
     ``query_rows`` (source rows, target rows) limits the queries of the two directions (SATR's sampled E-steps).
-    The two directions' top-K searches are one ``feature_topk_both``: one pass over the similarities when the
-    queries cover most of both clouds (the final pass over every voxel of large clouds).
+    With ``known``, the result on these features for ``query_rows``, the queries are every voxel: reselection
+    treats each query on its own, so only the rows outside ``query_rows`` are searched and merged with it (SATR's
+    last sampled E-step, reused by the final pass). The two directions' top-K searches are one
+    ``feature_topk_both``: one pass over the similarities when the queries cover most of both clouds.
     """
+    if known is not None:
+        if query_rows is None:
+            raise ValueError("known needs the query_rows it was computed for")
+        others = (_other_rows(query_rows[0], len(features_src)), _other_rows(query_rows[1], len(features_tgt)))
+        rest = candidate_sets(features_src, features_tgt, cues, config, others)
+        return _result(_merge(known.forward, rest.forward), _merge(known.backward, rest.backward))
     rows_src, rows_tgt = query_rows if query_rows is not None else (None, None)
     k = config.k_candidates
     with torch.no_grad():
@@ -414,26 +437,10 @@ def run_dcrm(
             )
             forward = _choose(sim_f, cand_f, cues, config, rows_src)
             backward = _choose(sim_b, cand_b, cues.reversed(), config, rows_tgt)
-    return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
+    return _result(forward, backward)
 
 
-def complete_dcrm(
-    features_src: torch.Tensor,
-    features_tgt: torch.Tensor,
-    cues: PairCues,
-    config: DcrmConfig,
-    queried: DcrmResult,
-    query_rows: tuple[torch.Tensor, torch.Tensor],
-) -> DcrmResult:
-    """``run_dcrm`` over every voxel, given ``queried``, its result on the same features for ``query_rows``.
-
-    Reselection treats each query row on its own, so only the rows outside ``query_rows`` are searched and their
-    matches are merged with the queried ones (SATR's last sampled E-step, reused by the final pass).
-    """
-    rows_src, rows_tgt = query_rows
-    others = (_other_rows(rows_src, len(features_src)), _other_rows(rows_tgt, len(features_tgt)))
-    rest = run_dcrm(features_src, features_tgt, cues, config, others)
-    forward, backward = _merge(queried.forward, rest.forward), _merge(queried.backward, rest.backward)
+def _result(forward: DcrmMatches, backward: DcrmMatches) -> DcrmResult:
     return DcrmResult(forward=forward, backward=backward, average_rank=average_rank([forward, backward]))
 
 
@@ -464,8 +471,8 @@ def _merge(first: DcrmMatches, second: DcrmMatches) -> DcrmMatches:
 
 
 def dcrm(pair: PairInput, config: DcrmConfig, cues: PairCues | None = None) -> DcrmResult:
-    """DCRM on the teacher's features of ``pair``; pass ``cues`` to reuse saliency and semantics."""
-    return run_dcrm(pair.source.features, pair.target.features, cues or pair_cues(pair, config), config)
+    """``candidate_sets`` on the teacher's features of ``pair``; pass ``cues`` to reuse saliency and semantics."""
+    return candidate_sets(pair.source.features, pair.target.features, cues or pair_cues(pair, config), config)
 
 
 def average_rank(matches: list[DcrmMatches]) -> float:

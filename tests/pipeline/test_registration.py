@@ -3,18 +3,9 @@
 import numpy as np
 import pytest
 
-from pipeline.archives.formats import read_ply
 from pipeline.geometry import random_rigid, transform_points
 from pipeline.metrics import feature_match_recall, pose_errors
 from pipeline.registration import Fpfh, FpfhConfig, Ransac, RansacConfig, make_estimator, make_features
-
-
-@pytest.fixture(scope="module")
-def koide_pair(shared_data):
-    folder = shared_data / "hdl32e_pair_koide" / "small_gicp"
-    source, _ = read_ply(folder / "source.ply")
-    target, _ = read_ply(folder / "target.ply")
-    return source, target, np.loadtxt(folder / "T_target_source.txt")
 
 
 def test_fpfh_matches_the_real_pair_far_above_chance(koide_pair):

@@ -13,7 +13,7 @@ from pipeline.archives import open_archive
 from pipeline.geometry import transform_points
 from pipeline.labeler.base import LabelerOptionsError, labeler_config, make_labeler
 from pipeline.labeler.caesar import ABLATIONS, _mutual_rows
-from pipeline.labeler.dcrm import DcrmConfig, pair_cues, run_dcrm
+from pipeline.labeler.dcrm import DcrmConfig, candidate_sets, pair_cues
 from pipeline.labeler.inputs import PairInput, prepare_cloud, raw_index
 from pipeline.labeler.knn import feature_topk
 from pipeline.labeler.runner import PairLabelingRunner, build_teacher
@@ -110,10 +110,10 @@ def test_the_spd_mutual_check_reads_the_final_pass_and_equals_a_search(archive, 
     scans = [archive.load(pair.sequence, frame) for frame in (pair.source, pair.target)]
     source, target = (prepare_cloud(scan.points, teacher, OracleSegmenter()(scan)) for scan in scans)
     cues = pair_cues(PairInput(source, target), DcrmConfig())
-    plain = run_dcrm(source.features, target.features, cues, DcrmConfig())
+    plain = candidate_sets(source.features, target.features, cues, DcrmConfig())
     # a threshold at the median similarity of the forward picks drops query voxels of both directions
     config = DcrmConfig(similarity_threshold=float(plain.forward.similarities.median()))
-    result = run_dcrm(source.features, target.features, cues, config)
+    result = candidate_sets(source.features, target.features, cues, config)
     assert result.forward.num_matches < source.num_voxels and result.backward.num_matches < target.num_voxels
     # labels: every source voxel with its nearest target voxel (mutual or not), and as many random pairs
     _, nearest = feature_topk(source.features, target.features, 1)

@@ -3,8 +3,6 @@ reselection on a real synthetic scan pair raising the inlier ratio over the feat
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -12,96 +10,41 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from pipeline.archives import open_archive
-from pipeline.geometry import invert, relative_pose, transform_points
+from pipeline.geometry import invert, transform_points
 from pipeline.labeler.dcrm import (
     CloudCues,
     DcrmConfig,
     PairCues,
     average_rank_gt,
-    complete_dcrm,
+    candidate_sets,
     dcrm,
     geometric_saliency,
     inlier_ratio,
     jensen_shannon,
     pair_cues,
     reselect,
-    run_dcrm,
     semantic_score,
 )
-from pipeline.labeler.inputs import CloudInput, PairInput
+from pipeline.labeler.inputs import PairInput
 from pipeline.segmentation.base import SegmenterOutput
 from pipeline.segmentation.oracle import OracleSegmenter, one_hot_output
-from pipeline.sparse import voxelize
 from schemas.scan import Scan
-
-VOXEL_M = 0.5  # coarse voxels keep the test clouds at about 2-3k voxels
-CROP_M = 18.0  # and so does a crop around the sensor
-GROUP = 5  # target voxels per feature-space cluster: the true match is somewhere in a top-5 list
-MATCH_FIELDS = ("src_rows", "tgt_rows", "ranks", "scores", "similarities", "candidates", "candidate_scores")
-
+from tests.pipeline.labeler.helpers import (
+    MATCH_FIELDS,
+    VOXEL_M,
+    build_pair,
+    clustered_features,
+    load_pair,
+    make_cloud,
+    saliency_sorted,
+    true_matches,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# helpers (the SATR tests import them)
-
-
-@pytest.fixture(scope="session")
-def small_archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 4-frame synthetic KITTI-like sequence (HDL-64E in a street with labels), written once per run."""
-    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
-
-    out = tmp_path_factory.mktemp("dcrm_synth")
-    synthesize(
-        out, SynthConfig(seed=7, layouts=("kitti",), sequences=(SynthSequence(name="08", split="test", frames=4),))
-    )
-    return out / "kitti"
-
-
-def load_pair(archive_root: Path, source: int = 0, target: int = 2) -> tuple[Scan, Scan, np.ndarray]:
-    """Two cropped scans of the sequence and the ground truth T_target_source."""
-    archive = open_archive("kitti", archive_root)
-    scans = []
-    for frame in (source, target):
-        scan = archive.load("08", frame)
-        keep = np.linalg.norm(scan.points[:, :2], axis=1) < CROP_M
-        assert scan.labels is not None
-        scans.append(
-            Scan(
-                scan_id=scan.scan_id,
-                sequence=scan.sequence,
-                frame=scan.frame,
-                points=scan.points[keep],
-                intensity=scan.intensity[keep],
-                T_world_sensor=scan.T_world_sensor,
-                content_hash=scan.content_hash,
-                labels=scan.labels[keep],
-            )
-        )
-    assert scans[0].T_world_sensor is not None and scans[1].T_world_sensor is not None
-    return scans[0], scans[1], relative_pose(scans[1].T_world_sensor, scans[0].T_world_sensor)
-
-
-def make_cloud(scan: Scan, features_for: np.ndarray | None, semantics: SegmenterOutput | None) -> CloudInput:
-    """A CloudInput at VOXEL_M without a teacher; features (M, d) are set later by ``with_features``."""
-    voxels = voxelize(scan.points, VOXEL_M)
-    voxel_to_point = voxels.voxel_to_point.numpy()
-    num_voxels = len(voxel_to_point)
-    features = torch.zeros(num_voxels, 32) if features_for is None else torch.from_numpy(features_for).float()
-    return CloudInput(
-        points=scan.points,
-        voxel_coords=voxels.coords,
-        voxel_to_point=voxel_to_point,
-        positions=torch.from_numpy(scan.points[voxel_to_point].astype(np.float32)),
-        features=features,
-        sem_embeddings=None if semantics is None else torch.from_numpy(semantics.embeddings[voxel_to_point]),
-        sem_probabilities=None if semantics is None else torch.from_numpy(semantics.probabilities()[voxel_to_point]),
-    )
-
-
-def with_features(cloud: CloudInput, features: np.ndarray) -> CloudInput:
-    return CloudInput(**{**cloud.__dict__, "features": F.normalize(torch.from_numpy(features).float(), dim=1)})
+# helpers
 
 
 def degraded(scan: Scan, flip_fraction: float, seed: int) -> Scan:
@@ -112,56 +55,6 @@ def degraded(scan: Scan, flip_fraction: float, seed: int) -> Scan:
     flip = rng.random(len(labels)) < flip_fraction
     labels[flip] = rng.integers(1, 20, int(flip.sum()))
     return Scan(**{**scan.__dict__, "labels": labels})
-
-
-def true_matches(pair: PairInput, T_target_source: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(M,) nearest target voxel of every transformed source voxel and (M,) whether it is within one voxel."""
-    moved = transform_points(T_target_source, pair.source.positions.numpy().astype(np.float64))
-    distance, match = cKDTree(pair.target.positions.numpy()).query(moved)
-    return match, distance <= VOXEL_M
-
-
-def clustered_features(
-    pair: PairInput,
-    T_target_source: np.ndarray,
-    target_order: np.ndarray,
-    seed: int,
-    dim: int = 32,
-    noise: float = 0.05,
-) -> PairInput:
-    """Teacher-like features whose true match is inside the top-5 but at a random place in it.
-
-    Target voxels are cut into clusters of GROUP consecutive rows of ``target_order``; each cluster shares a
-    random code plus noise. A source voxel with a true match gets the code of its match's cluster plus noise
-    (so the NN is right about 1 time in 5), one without gets a random feature.
-    """
-    rng = np.random.default_rng(seed)
-    num_target = pair.target.num_voxels
-    cluster = np.empty(num_target, dtype=np.int64)
-    cluster[target_order] = np.arange(num_target) // GROUP
-    codes = rng.standard_normal((cluster.max() + 1, dim))
-    codes /= np.linalg.norm(codes, axis=1, keepdims=True)
-    features_tgt = codes[cluster] + noise * rng.standard_normal((num_target, dim))
-    match, has_match = true_matches(pair, T_target_source)
-    features_src = np.where(
-        has_match[:, None],
-        codes[cluster[match]] + noise * rng.standard_normal((len(match), dim)),
-        rng.standard_normal((len(match), dim)),
-    )
-    return PairInput(with_features(pair.source, features_src), with_features(pair.target, features_tgt))
-
-
-def build_pair(source: Scan, target: Scan, segmenter: OracleSegmenter | None) -> PairInput:
-    sem_src = None if segmenter is None else segmenter(source)
-    sem_tgt = None if segmenter is None else segmenter(target)
-    return PairInput(make_cloud(source, None, sem_src), make_cloud(target, None, sem_tgt))
-
-
-def saliency_sorted(pair: PairInput, seed: int) -> np.ndarray:
-    """Target rows by saliency (random among equal values): clusters of similar geometry, mixed classes."""
-    rho = geometric_saliency(pair.target.positions, 48).numpy()
-    rng = np.random.default_rng(seed)
-    return np.lexsort((rng.random(len(rho)), rho))
 
 
 def forward_inlier_ratio(pair: PairInput, config: DcrmConfig, T_target_source: np.ndarray) -> float:
@@ -392,7 +285,7 @@ def test_both_directions_cues_reuse_and_proposals(small_archive):
     pair = clustered_features(pair, T_target_source, saliency_sorted(pair, 0), seed=0)
     config = DcrmConfig()
     cues = pair_cues(pair, config)
-    result = run_dcrm(pair.source.features, pair.target.features, cues, config)
+    result = candidate_sets(pair.source.features, pair.target.features, cues, config)
     assert result.forward.num_queries == pair.source.num_voxels
     assert result.backward.num_queries == pair.target.num_voxels
     assert bool((result.backward.tgt_rows < pair.source.num_voxels).all())
@@ -440,9 +333,9 @@ def test_completing_a_sampled_pass_equals_the_pass_over_every_voxel(small_archiv
     for config in (DcrmConfig(), DcrmConfig(feature_weight=2.0, similarity_threshold=0.6)):
         cues = pair_cues(pair, config)
         features = (pair.source.features, pair.target.features)
-        full = run_dcrm(*features, cues, config)
-        sampled = run_dcrm(*features, cues, config, rows)
-        completed = complete_dcrm(*features, cues, config, sampled, rows)
+        full = candidate_sets(*features, cues, config)
+        sampled = candidate_sets(*features, cues, config, rows)
+        completed = candidate_sets(*features, cues, config, rows, known=sampled)
         for got, expected in ((completed.forward, full.forward), (completed.backward, full.backward)):
             assert got.num_queries == expected.num_queries
             for name in MATCH_FIELDS:

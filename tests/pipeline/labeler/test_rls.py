@@ -5,7 +5,6 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from pipeline.archives.formats import read_ply
 from pipeline.geometry import random_rigid, transform_points, voxel_downsample_indices
 from pipeline.labeler.rls import RlsConfig, reliable_label_selection
 from pipeline.labeler.sc2pcr import DegenerateCorrespondences, top_rows
@@ -13,16 +12,10 @@ from pipeline.metrics import inlier_ratio, pose_errors
 
 
 @pytest.fixture(scope="module")
-def voxels(shared_data):
+def voxels(koide_pair):
     """(source voxels (Ms, 3), target voxels (Mt, 3), T_target_source) of the real pair at 0.3 m."""
-    folder = shared_data / "hdl32e_pair_koide" / "small_gicp"
-    source, _ = read_ply(folder / "source.ply")
-    target, _ = read_ply(folder / "target.ply")
-    return (
-        source[voxel_downsample_indices(source, 0.3)],
-        target[voxel_downsample_indices(target, 0.3)],
-        np.loadtxt(folder / "T_target_source.txt"),
-    )
+    source, target, T_target_source = koide_pair
+    return source[voxel_downsample_indices(source, 0.3)], target[voxel_downsample_indices(target, 0.3)], T_target_source
 
 
 def _proposals(voxels, n, inlier_ratio_, rng):

@@ -11,34 +11,40 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pipeline.labeler import satr
-from pipeline.labeler.dcrm import DcrmConfig, DcrmMatches, average_rank_gt, dcrm, inlier_ratio, pair_cues, run_dcrm
+from pipeline.labeler.dcrm import (
+    DcrmConfig,
+    DcrmMatches,
+    average_rank_gt,
+    candidate_sets,
+    dcrm,
+    inlier_ratio,
+    pair_cues,
+)
 from pipeline.labeler.inputs import PairInput
 from pipeline.labeler.satr import (
     REFINE_CHUNK_ROWS,
     SatrConfig,
-    _satr_loss,
-    _stack,
-    _step_rows,
-    _training_subset,
     build_module,
+    em,
     num_parameters,
     reconstruction_loss,
     refine_batch,
     rerank_terms,
     volume_regulariser,
 )
+from pipeline.labeler.satr.batch import stack
+from pipeline.labeler.satr.em import training_subset
+from pipeline.labeler.satr.losses import satr_loss, step_rows
 from pipeline.rows import take_rows
 from pipeline.segmentation.oracle import OracleSegmenter
 from pipeline.sparse import CoordinateManager
-from tests.pipeline.test_dcrm import (
+from tests.pipeline.labeler.helpers import (
     MATCH_FIELDS,
     VOXEL_M,
     build_pair,
     clustered_features,
     load_pair,
     saliency_sorted,
-    small_archive,  # noqa: F401  (the fixture)
     true_matches,
     with_features,
 )
@@ -52,7 +58,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def scans(small_archive):  # noqa: F811
+def scans(small_archive):
     return load_pair(small_archive)
 
 
@@ -172,7 +178,7 @@ def test_the_batch_loss_is_every_pairs_losses_taken_one_by_one(noisy_pair, good_
     sum, pair by pair and direction by direction, on the refined features of every voxel."""
     config = SatrConfig(training_queries=0, reconstruction_sample=0)  # every pair of C_hat: sizes differ
     batch = [noisy_pair, good_pair]
-    stacked = _stack(batch, needs_semantics=True)
+    stacked = stack(batch, needs_semantics=True)
     stacked = replace(stacked, features_geo=stacked.features_geo.double(), features_sem=stacked.features_sem.double())
     generator = torch.Generator().manual_seed(0)
     module = build_module(32, stacked.d_sem, config, generator).double()
@@ -182,16 +188,16 @@ def test_the_batch_loss_is_every_pairs_losses_taken_one_by_one(noisy_pair, good_
     with torch.no_grad():
         h_g = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager)
     results = [
-        _training_subset(run_dcrm(p.source.features, p.target.features, pair_cues(p, SEMANTIC_DCRM), SEMANTIC_DCRM),
-                         config.training_queries, generator)
+        training_subset(candidate_sets(p.source.features, p.target.features, pair_cues(p, SEMANTIC_DCRM),
+                                       SEMANTIC_DCRM), config.training_queries, generator)
         for p in batch
     ]  # fmt: skip
-    step = _step_rows(module, stacked, results, h_g, None, config)
+    step = step_rows(module, stacked, results, h_g, None, config)
 
     def gradients(loss: torch.Tensor) -> list[torch.Tensor]:
         return list(torch.autograd.grad(loss, list(module.parameters()), allow_unused=True, materialize_grads=True))
 
-    batched = _satr_loss(module, stacked, step, config, generator)
+    batched = satr_loss(module, stacked, step, config, generator)
     unit = F.normalize(module.refine(stacked.features_geo, h_g), dim=1)  # every voxel, by autograd
     h_now = module.residual(stacked.features_geo, stacked.features_sem, stacked.manager)
     reconstructed = module.reconstruct(stacked.features_geo, h_now)
@@ -388,14 +394,19 @@ def test_after_the_last_m_step_allowed_the_e_step_is_the_final_pass(noisy_pair, 
     final pass (nothing is completed after it): C_tilde is DCRM over every voxel of the final features, and the
     stop rule's last AR is still the sampled queries'."""
     calls = []
-    dcrm_all = satr._dcrm_all
+    dcrm_all, candidate_sets_of = em.dcrm_all, em.candidate_sets
 
     def recording(features, cues, config, queries):
         calls.append(list(queries))
         return dcrm_all(features, cues, config, queries)
 
-    monkeypatch.setattr(satr, "_dcrm_all", recording)
-    monkeypatch.setattr(satr, "complete_dcrm", lambda *args: pytest.fail("completed a pass over every voxel"))
+    def never_completing(*args, known=None):
+        if known is not None:
+            pytest.fail("completed a pass over every voxel")
+        return candidate_sets_of(*args)
+
+    monkeypatch.setattr(em, "dcrm_all", recording)
+    monkeypatch.setattr(em, "candidate_sets", never_completing)
     config = SatrConfig(max_iterations=2, steps_per_iteration=3, ar_tolerance=0.0, query_sample=1000,
                         training_queries=300, reconstruction_sample=100)  # fmt: skip
     result = refine_batch([noisy_pair], config, SEMANTIC_DCRM, torch.Generator().manual_seed(0))
@@ -404,12 +415,13 @@ def test_after_the_last_m_step_allowed_the_e_step_is_the_final_pass(noisy_pair, 
     assert sample is not None and calls[-1] == [None] and len(calls) == 3
     [pair_result] = result.pairs
     features, cues = (pair_result.features_src, pair_result.features_tgt), pair_cues(noisy_pair, SEMANTIC_DCRM)
-    full = run_dcrm(*features, cues, SEMANTIC_DCRM)
+    full = candidate_sets(*features, cues, SEMANTIC_DCRM)
     for got, expected in ((pair_result.dcrm.forward, full.forward), (pair_result.dcrm.backward, full.backward)):
         for name in MATCH_FIELDS:
             assert torch.equal(getattr(got, name), getattr(expected, name)), name
     assert pair_result.ar_after == full.average_rank
-    assert result.ar_history[-1] == run_dcrm(*features, cues, SEMANTIC_DCRM, sample).average_rank != full.average_rank
+    sampled = candidate_sets(*features, cues, SEMANTIC_DCRM, sample)
+    assert result.ar_history[-1] == sampled.average_rank != full.average_rank
     assert result.seconds("dcrm") > 0
 
 
