@@ -45,14 +45,11 @@ import torch
 from pipeline.labeler.sc2pcr import (
     Hypotheses,
     Sc2PcrConfig,
-    Sc2PcrEstimator,
-    Sc2PcrEstimatorConfig,
     Sc2PcrResult,
     _subsample,
     check_correspondences,
     consensus,
     leading_eigenvector,
-    match_features,
     refine,
     sc2pcr,
     weighted_svd,
@@ -179,7 +176,14 @@ def child(args: argparse.Namespace) -> None:
     """One (estimator, N) measurement; prints one JSON line."""
     from pipeline.geometry import transform_points
     from pipeline.metrics import pose_errors
-    from pipeline.registration import Features, Ransac, RansacConfig
+    from pipeline.registration import (
+        Features,
+        Ransac,
+        RansacConfig,
+        Sc2PcrEstimator,
+        Sc2PcrEstimatorConfig,
+        match_features,
+    )
 
     torch.set_num_threads(args.threads)
     data = np.load(Path(args.folder) / "pair.npz")

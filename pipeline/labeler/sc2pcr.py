@@ -26,26 +26,21 @@ labeler turns it into a failed row. Numerics: compatibilities in float32 on cent
 from __future__ import annotations
 
 import functools
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.kernels import thread_scratch
-from pipeline.labeler.knn import feature_topk, mutual_mask
 from pipeline.labeler.sc2pcr_cpu import (
     PositiveEntries,
     compatibility_cpu,
     consensus_counts_cpu,
     second_order_sparse_cpu,
 )
-from pipeline.registration import Features, RansacConfig, RegistrationResult
 
 _BLOCK_ELEMENTS = 1 << 21  # float32 entries per block of the N x N first-order work (8 MB)
-_MATCH_CHUNK = 1024  # query rows per float64 similarity block: 1024 x 8000 is 66 MB
 _SPARSE_BELOW = 0.25  # hard entries share below which bit-packed SC2 beats the VNNI int8 product (1 thread)
 _DENSITY_SAMPLE_ROWS = 128  # seed rows that estimate that share
 _SPARSE_SC_BELOW = 0.15  # positive SC share below which the power iteration reads SC's positive entries alone
@@ -505,77 +500,3 @@ def best_hypothesis(
     T = refine(hypotheses.T_target_source[best], src, tgt, config.refine_threshold_m, config.refine_iterations, weights)
     mask = consensus(T, src, tgt, config.inlier_threshold_m)[0]
     return Sc2PcrResult(T, mask, int(mask.sum()), best, hypotheses)
-
-
-class Sc2PcrEstimatorConfig(BaseModel):
-    """Feature NN matching (Euclidean, source -> target) + SC2-PCR, for the registration evaluator."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    n_points: int = Field(5000, ge=3, description="random keypoints kept per cloud before matching (protocol)")
-    mutual_filter: bool = Field(False, description="keep only mutual feature nearest neighbours (protocol: off)")
-    sc2: Sc2PcrConfig = Sc2PcrConfig()
-    device: str = Field("cpu", description="torch device of matching and SC2-PCR")
-
-
-class Sc2PcrEstimator:
-    """The ``sc2`` estimator: same input and protocol as ``Ransac`` with SC2-PCR instead of RANSAC.
-
-    ``config`` may be a RansacConfig, since the evaluator hands every estimator its ``ransac`` section: then
-    only its matching settings (n_points, mutual_filter) are used and SC2-PCR runs with its KITTI defaults.
-    ``n_inliers`` of the result counts correspondences within SC2-PCR's inlier threshold (0.6 m).
-    Degenerate input (e.g. fewer than 3 keypoints) raises DegenerateCorrespondences.
-    """
-
-    def __init__(self, config: Sc2PcrEstimatorConfig | RansacConfig | None = None) -> None:
-        if isinstance(config, RansacConfig):
-            config = Sc2PcrEstimatorConfig(n_points=config.n_points, mutual_filter=config.mutual_filter)
-        self.config = config or Sc2PcrEstimatorConfig()
-
-    def __call__(self, source: Features, target: Features, seed: int) -> RegistrationResult:
-        cfg = self.config
-        rng = np.random.default_rng(seed)
-        start = time.perf_counter()
-        src_points, src_desc = _random_keypoints(source, cfg.n_points, rng)
-        tgt_points, tgt_desc = _random_keypoints(target, cfg.n_points, rng)
-        device = torch.device(cfg.device)
-        src_rows, tgt_rows = match_features(
-            torch.from_numpy(src_desc).to(device), torch.from_numpy(tgt_desc).to(device), cfg.mutual_filter
-        )
-        p = torch.from_numpy(src_points).to(device)[src_rows]
-        q = torch.from_numpy(tgt_points).to(device)[tgt_rows]
-        generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
-        result = sc2pcr(p, q, cfg.sc2, generator=generator)
-        return RegistrationResult(
-            result.T_target_source.cpu().numpy().copy(), result.n_inliers, time.perf_counter() - start
-        )
-
-
-def match_features(
-    src_descriptors: torch.Tensor, tgt_descriptors: torch.Tensor, mutual: bool = False
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Euclidean nearest target descriptor of every source descriptor (A, D), (B, D) -> rows (K,), (K,) int64.
-
-    FPFH descriptors are not normalised, so the ranking is by ||a - b||^2 = |a|^2 - 2 a.b + |b|^2, computed
-    as the dot product of [2a, -1] and [b, |b|^2] (float64) with the chunked ``feature_topk``.
-    """
-    a, b = src_descriptors.double(), tgt_descriptors.double()
-    queries = torch.cat([2 * a, -torch.ones_like(a[:, :1])], dim=1)
-    keys = torch.cat([b, b.square().sum(dim=1, keepdim=True)], dim=1)
-    _, nn = feature_topk(queries, keys, 1, chunk=_MATCH_CHUNK)
-    src_rows = torch.arange(len(a), device=a.device)
-    tgt_rows = nn[:, 0]
-    if mutual:
-        back_queries = torch.cat([2 * b, -torch.ones_like(b[:, :1])], dim=1)
-        back_keys = torch.cat([a, a.square().sum(dim=1, keepdim=True)], dim=1)
-        _, back = feature_topk(back_queries, back_keys, 1, chunk=_MATCH_CHUNK)
-        keep = mutual_mask(tgt_rows, back[:, 0])
-        src_rows, tgt_rows = src_rows[keep], tgt_rows[keep]
-    return src_rows, tgt_rows
-
-
-def _random_keypoints(features: Features, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(points (M, 3) float64, descriptors (M, D) float32) of at most ``n`` random keypoints (as Ransac)."""
-    if len(features.points) > n:
-        keep = rng.permutation(len(features.points))[:n]
-        return features.points[keep].astype(np.float64), features.descriptors[keep]
-    return features.points.astype(np.float64), features.descriptors

@@ -11,20 +11,17 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from pipeline.archives import open_archive
-from pipeline.archives.formats import read_ply
 from pipeline.evaluate import EvalConfig, run_evaluation
 from pipeline.geometry import random_rigid, transform_points, voxel_downsample_indices
 from pipeline.labeler.sc2pcr import (
     DegenerateCorrespondences,
     Sc2PcrConfig,
-    Sc2PcrEstimator,
     common_neighbours,
     compatibility,
     consensus,
     generate_hypotheses,
     inlier_counts,
     leading_eigenvector,
-    match_features,
     pick_seeds,
     sc2pcr,
     sc_leading_eigenvector,
@@ -34,15 +31,7 @@ from pipeline.labeler.sc2pcr import (
 from pipeline.labeler.sc2pcr_cpu import HYPOTHESIS_PART, PositiveEntries
 from pipeline.metrics import pose_errors
 from pipeline.pairs import pairs_of_archive, with_ground_truth
-from pipeline.registration import Features, Fpfh, RansacConfig, make_estimator
-
-
-@pytest.fixture(scope="module")
-def koide(shared_data):
-    folder = shared_data / "hdl32e_pair_koide" / "small_gicp"
-    source, _ = read_ply(folder / "source.ply")
-    target, _ = read_ply(folder / "target.ply")
-    return source, target, np.loadtxt(folder / "T_target_source.txt")
+from pipeline.registration import Features, Fpfh, RansacConfig, Sc2PcrEstimator, make_estimator, match_features
 
 
 def _as_torch(*arrays):
@@ -52,7 +41,7 @@ def _as_torch(*arrays):
 @pytest.fixture(scope="module")
 def today():
     """The SC2-PCR implementation before the int8 / shared-distance rewrite, as the benchmark keeps it."""
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_sc2pcr.py"
+    path = Path(__file__).resolve().parents[3] / "benchmarks" / "bench_sc2pcr.py"
     spec = importlib.util.spec_from_file_location("bench_sc2pcr", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses and pydantic look the module up by name
@@ -138,11 +127,11 @@ def test_compatibility_matches_numpy(fused):
     assert 0.2 < compat.hard.numpy().mean() < 0.9  # the case is not trivial
 
 
-def test_the_fused_kernel_agrees_with_the_torch_blocks_on_a_real_scan(koide):
+def test_the_fused_kernel_agrees_with_the_torch_blocks_on_a_real_scan(koide_pair):
     """Both paths at 3003 correspondences of real voxels (distances up to ~100 m): SC to float32 rounding, the
     masks equal except within that rounding of a threshold, the NMS pairs (row-major order) equal (3003 rows: the
     NMS kernel's last 8-byte word of marks is part padding)."""
-    source, _, _ = koide
+    source, _, _ = koide_pair
     rng = np.random.default_rng(12)
     voxels = source[voxel_downsample_indices(source, 0.3)]
     src, tgt, _, _ = _planted(rng, 3003, 0.8, noise_m=0.1, points=voxels)
@@ -355,13 +344,13 @@ def test_inlier_counts_match_the_consensus_masks():
     np.testing.assert_array_equal(inlier_counts(Ts[0], p, q, 0.6)[1].numpy(), counts[:1].double().numpy())
 
 
-def test_hypotheses_and_poses_are_todays(today, koide):
+def test_hypotheses_and_poses_are_todays(today, koide_pair):
     """Against the implementation before the rewrite: the same seeds and winner, poses equal to 1e-8.
 
     The seeds are compared as a set, each with its hypothesis: the two compute SC with different float32
     roundings, so two seeds whose confidences tie to a few ulp may come in either order (seen on an AVX2 CPU).
     """
-    source, _, _ = koide
+    source, _, _ = koide_pair
     voxels = source[voxel_downsample_indices(source, 0.3)]
     rng = np.random.default_rng(11)
     for n, outlier_ratio, config in ((1500, 0.9, Sc2PcrConfig()), (900, 0.7, Sc2PcrConfig(max_correspondences=600))):
@@ -389,8 +378,8 @@ def test_hypotheses_and_poses_are_todays(today, koide):
 
 @pytest.mark.parametrize("outlier_ratio", [0.9, 0.95])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_sc2pcr_recovers_a_known_transform_among_outliers(koide, outlier_ratio, seed):
-    source, _, _ = koide
+def test_sc2pcr_recovers_a_known_transform_among_outliers(koide_pair, outlier_ratio, seed):
+    source, _, _ = koide_pair
     voxels = source[voxel_downsample_indices(source, 0.3)]
     rng = np.random.default_rng(seed)
     src, tgt, T, inlier = _planted(rng, 3000, outlier_ratio, noise_m=0.05, points=voxels)
@@ -470,8 +459,8 @@ def test_sc2_registers_fpfh_on_synthetic_pairs_beyond_10m(synthetic_archive):
         assert rre < 5.0 and rte < 2.0, (pair, rre, rte)
 
 
-def test_sc2_registers_fpfh_on_the_real_hdl32e_pair(koide):
-    source, target, T_gt = koide
+def test_sc2_registers_fpfh_on_the_real_hdl32e_pair(koide_pair):
+    source, target, T_gt = koide_pair
     fpfh = Fpfh()
     a, b = fpfh(source), fpfh(target)
     estimator = make_estimator("sc2", config=RansacConfig())  # as the evaluator builds it
@@ -485,7 +474,7 @@ def test_sc2_registers_fpfh_on_the_real_hdl32e_pair(koide):
 def test_the_evaluator_runs_the_sc2_estimator(koide_folder):
     archive = open_archive("folder", koide_folder)
     config = EvalConfig(estimator="sc2")
-    report = run_evaluation(archive, [with_ground_truth(archive.index("koide"), 0, 1)], config, progress=False)
+    report = run_evaluation(archive, [with_ground_truth(archive.index("koide_pair"), 0, 1)], config, progress=False)
     (row,) = report.pairs
     assert report.n_errors == 0 and row.error is None
     assert row.success and row.rre_deg < 2.5 and row.rte_m < 0.3, row
