@@ -36,12 +36,13 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
-from importlib.metadata import EntryPoint, entry_points
+from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
+from pipeline.plugins import entry_points_by_name
 from schemas.scan import Scan
 from schemas.semantics import NUM_TRAIN_CLASSES
 
@@ -178,10 +179,7 @@ def register_segmenter(name: str) -> Callable[[F], F]:
 
 def plugin_entry_points() -> dict[str, EntryPoint]:
     """The installed entry points of the group ``caesar.segmenters``, by name (the first one wins)."""
-    found: dict[str, EntryPoint] = {}
-    for entry_point in entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(entry_point.name, entry_point)
-    return found
+    return entry_points_by_name(ENTRY_POINT_GROUP)
 
 
 def segmenter_names() -> list[str]:
