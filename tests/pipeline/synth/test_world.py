@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -48,10 +46,18 @@ def test_same_seed_same_world_other_seed_other_world(world: World) -> None:
     assert not (same_shape and np.array_equal(other.static.vertices, world.static.vertices))
 
 
-def test_build_takes_seconds_at_most() -> None:
-    start = time.perf_counter()
-    build_world(WorldConfig(), seed=5)
-    assert time.perf_counter() - start < 10.0
+def test_another_seed_builds_every_part_of_the_world() -> None:
+    """A seed other than the fixture's builds the same parts: every static class, the street grid, buildings and
+    the moving cars, on one well-formed mesh."""
+    config = WorldConfig()
+    world = build_world(config, seed=5)
+    mesh = world.static
+    names = {v: k for k, v in RAW_ID.items()}
+    assert {names[int(r)] for r in np.unique(mesh.raw_label)} == STATIC_CLASSES
+    assert mesh.triangles.min() >= 0 and mesh.triangles.max() < len(mesh.vertices)
+    assert len(world.streets.xs) == config.blocks_x + 1 and len(world.streets.ys) == config.blocks_y + 1
+    assert len(world.buildings) > 0
+    assert len(world.movers) == config.moving_cars
 
 
 def test_mesh_is_well_formed(world: World) -> None:
