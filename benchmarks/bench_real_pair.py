@@ -1,6 +1,6 @@
 """The labelers on a real KITTI-size pair, side by side: seconds per pair by stage and CAESAR / EYOC-style.
 
-Pair: the real SemanticKITTI scan (``../shared/data/semantickitti_scan``, 123k points, about 28.7k voxels at
+Pair: the real SemanticKITTI scan (``tests/data/semantickitti_scan``, 123k points, about 28.7k voxels at
 0.3 m) and a copy of it moved by ``--yaw`` degrees and ``--shift`` metres, labeled as one pair per batch (SATR
 adapts to that pair alone). ``--batch N`` labels N such pairs as one batch, as a labeling job does: copies i = 0 ..
 N - 1 moved by yaw + 5 i degrees and shift (1 + i / 2) metres. Teacher: the small random init the loop starts

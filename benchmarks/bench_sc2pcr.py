@@ -58,9 +58,10 @@ from pipeline.labeler.sc2pcr import (
     weighted_svd,
 )
 
-# ../shared/data beside the project root, as in tests/conftest.py; CAESAR_SHARED_DATA overrides it
-SHARED_DATA = Path(os.environ.get("CAESAR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-SCAN = SHARED_DATA / "semantickitti_scan" / "000000.bin"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for the real samples
+from tests.samples import SAMPLES
+
+SCAN = SAMPLES / "semantickitti_scan" / "000000.bin"
 
 
 # --- today's SC2-PCR hypotheses (before the int8 / shared-distance rewrite), the reference of the ratio --------

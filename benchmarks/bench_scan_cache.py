@@ -1,6 +1,6 @@
 """The scan cache at KITTI size: bytes per scan, what float16 storage does to s_sem, read vs recompute time.
 
-Scans: the real SemanticKITTI scan (``../shared/data/semantickitti_scan``, 123k points) and one synthetic HDL-64E
+Scans: the real SemanticKITTI scan (``tests/data/semantickitti_scan``, 123k points) and one synthetic HDL-64E
 scan, both voxelised at the labeler's 0.3 m. F_sem: the built-in UNet, from ``--segmenter-checkpoint`` or a
 seeded random init (32-d embeddings, 10 classes; its outputs are not trained, but their storage error is what is
 measured here). Errors: the embedding cosine and s_sem (eq. sem_score) of every DCRM candidate pair (the feature
@@ -16,6 +16,7 @@ Times: a cache hit (read, verify, voxel-map check) against the recompute (segmen
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from pathlib import Path
 
@@ -37,7 +38,10 @@ from pipeline.segmentation.unet import SegUNet, UNetConfig, save_unet_checkpoint
 from schemas.labels import PairLabels
 from schemas.scan import Scan, ScanPair
 
-REAL_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti_scan" / "000000.bin"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for the real samples
+from tests.samples import SAMPLES
+
+REAL_SCAN = SAMPLES / "semantickitti_scan" / "000000.bin"
 VOXEL_M = 0.3
 K_CANDIDATES = 5
 INLIER_M = 0.6

@@ -12,8 +12,8 @@ the layer and network timings reuse built maps. Each time is the median of ``--r
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,11 +24,12 @@ import torch
 from pipeline.fcgf import FCGFConfig, ResUNetBN2C
 from pipeline.sparse import CoordinateManager, SparseConv3d, SparseTensor, voxelize
 
-# ../shared/data beside the project root, as in tests/conftest.py; CAESAR_SHARED_DATA overrides it
-SHARED_DATA = Path(os.environ.get("CAESAR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for the real samples
+from tests.samples import SAMPLES
+
 SCANS = (
-    SHARED_DATA / "semantickitti_scan" / "000000.bin",
-    SHARED_DATA / "av2_7fab2350_two_sweeps" / "derived_315966265259836000_xyzi_float32.bin",
+    SAMPLES / "semantickitti_scan" / "000000.bin",
+    SAMPLES / "av2_7fab2350_two_sweeps" / "derived_315966265259836000_xyzi_float32.bin",
 )
 VOXEL_SIZE = 0.3
 # (stride in, stride out, kernel size) of every map the default FCGF builds

@@ -19,7 +19,7 @@ correlation with tIR and the calibration curve (5 bins of predicted probability)
 teacher and labeler. The final fit on all rows prints the coefficients to ship; ``--fit-only`` refits from an
 existing ``--out``.
 
-``--real`` instead labels the real pairs of ../shared/data (the HDL-32E pair, the two AV2 sweeps, the
+``--real`` instead labels the real pairs of tests/data (the HDL-32E pair, the two AV2 sweeps, the
 SemanticKITTI scan against copies moved by 1 m / 5 deg and 10 m / 60 deg with 2 cm noise, 70 % of the points)
 with the EYOC-style and feature-NN labelers (CAESAR needs an F_sem checkpoint for real scans) and each teacher
 of ``--teachers`` (default: the small random init of seed 0), and prints confidence, components and tIR per pair.
@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
+import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -43,6 +44,9 @@ from scipy.stats import spearmanr
 
 from schemas.labels import CONFIDENCE_COMPONENTS, PairLabels
 from schemas.scan import ScanPair
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for the real samples
+from tests.samples import SAMPLES
 
 if TYPE_CHECKING:
     from pipeline.archives.base import Archive
@@ -154,10 +158,9 @@ def real_pairs(folder: Path) -> dict[str, Path]:
 
     from pipeline.geometry import random_rigid, transform_points
 
-    data = Path(__file__).resolve().parents[2] / "shared" / "data"
-    koide = data / "hdl32e_pair_koide" / "small_gicp"
-    av2 = data / "av2_7fab2350_two_sweeps"
-    scan = np.fromfile(data / "semantickitti_scan" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    koide = SAMPLES / "hdl32e_pair_koide" / "small_gicp"
+    av2 = SAMPLES / "av2_7fab2350_two_sweeps"
+    scan = np.fromfile(SAMPLES / "semantickitti_scan" / "000000.bin", dtype=np.float32).reshape(-1, 4)
     rng = np.random.default_rng(0)
     made: dict[str, Path] = {}
 
@@ -322,7 +325,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--fit-only", action="store_true", help="refit from the rows in --out")
-    parser.add_argument("--real", action="store_true", help="only the check on the real pairs of ../shared/data")
+    parser.add_argument("--real", action="store_true", help="only the check on the real pairs of tests/data")
     args = parser.parse_args()
     if args.real:
         args.teachers = args.teachers or ["0"]

@@ -9,18 +9,17 @@ from pathlib import Path
 import pytest
 
 from tests import s3_server
+from tests.samples import SAMPLES, missing
 
 s3_server.configure_environment()  # before any Ray starts: its workers inherit the test S3 endpoint
-
-# ../shared/data beside the project root (CI lays a copy there too); CAESAR_SHARED_DATA overrides it.
-SHARED_DATA = Path(os.environ.get("CAESAR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    if not SHARED_DATA.is_dir():
-        pytest.fail(f"real LiDAR samples not found at {SHARED_DATA} (set CAESAR_SHARED_DATA)")
-    return SHARED_DATA
+    """The real LiDAR samples' root (tests/data, part of the clone); fails when any sample file is absent."""
+    if absent := missing():
+        pytest.fail(f"real LiDAR samples missing under {SAMPLES}: {', '.join(absent)}")
+    return SAMPLES
 
 
 @pytest.fixture(scope="session")
