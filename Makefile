@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= runs/demo
 
-.PHONY: demo test lint bench clean browser
+.PHONY: demo test lint bench clean browser image image-test
 
 # the dashboard tests drive Debian's chromium through its chromedriver; installed where missing (root, as on CI)
 browser:
@@ -35,6 +35,13 @@ test: lint browser
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_synth.py
 	$(BIN)/python benchmarks/bench_sparse_conv.py
+
+# the container image (docker/Dockerfile): docker build, or buildah without a Docker daemon; then run in the image
+image:
+	docker/image.sh build
+
+image-test:
+	docker/image.sh test
 
 clean:
 	rm -rf $(VENV) runs

@@ -9,27 +9,40 @@ FROM ${PYTHON_IMAGE}
 # cpu, or a CUDA tag of the PyTorch wheel index (cu118, cu121, cu124, ...)
 ARG VARIANT=cpu
 ARG TORCH_VERSION=2.13.0
+# empty: torch comes from the pip sources below instead (make image empties it when it mounts local wheel folders)
 ARG TORCH_INDEX=https://download.pytorch.org/whl
+# pip's sources, set only when the build is given them (make image passes the host's local wheel folders)
+ARG PIP_INDEX_URL
+ARG PIP_EXTRA_INDEX_URL
+ARG PIP_FIND_LINKS
+ARG PIP_CERT
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PATH=/opt/caesar/bin:$PATH
 
-# open3d links libusb and libgomp at import; curl serves the health checks
+# open3d links libusb, libgomp, libEGL, libGL and libX11 at import; curl serves the health checks
 # hadolint ignore=DL3008
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 curl \
+    && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libegl1 libgl1 libx11-6 curl \
     && rm -rf /var/lib/apt/lists/*
 
+# a virtual environment: a Debian base's own python3 refuses system-wide pip installs
+RUN python3 -m venv /opt/caesar
 WORKDIR /app
-RUN pip install --index-url "${TORCH_INDEX}/${VARIANT}" "torch==${TORCH_VERSION}"
+RUN pip install ${TORCH_INDEX:+--index-url="${TORCH_INDEX}/${VARIANT}"} "torch==${TORCH_VERSION}"
+COPY constraints/dev.txt constraints/dev.txt
 COPY pyproject.toml README.md ./
 COPY schemas schemas
 COPY pipeline pipeline
 COPY workers workers
 COPY service service
-RUN pip install . \
+# the development pins for everything but torch, which is the image's own (TORCH_VERSION, VARIANT)
+RUN grep -v '^torch==' constraints/dev.txt > /tmp/pins.txt \
+    && pip install -c /tmp/pins.txt . \
+    && rm /tmp/pins.txt \
     && groupadd --gid 1000 caesar \
     && useradd --uid 1000 --gid 1000 --create-home caesar \
     && mkdir -p /data /stores /state \

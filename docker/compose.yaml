@@ -78,7 +78,10 @@ services:
 
   api:
     <<: *node
-    # one process on purpose: it owns the job table and runs the job driver (no --workers N)
+    # a Ray driver needs a raylet on its own node: the API's container joins the cluster as a node without CPUs
+    # (no labeler actors on it), then runs the service in one process on purpose: it owns the job table and
+    # runs the job driver (no --workers N)
+    entrypoint: ["sh", "-c", "ray start --address=ray-head:6379 --num-cpus=0 && exec caesar \"$$@\"", "api"]
     command: ["serve", "--host", "0.0.0.0", "--port", "8000"]
     environment:
       <<: *env
