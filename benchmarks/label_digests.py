@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -33,7 +32,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_labeler beside this script
-SHARED_DATA = Path(os.environ.get("CAESAR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for the real samples
+from tests.samples import SAMPLES
+
 THREADS = 2
 
 
@@ -121,7 +122,7 @@ def real_scan_digest(tmp: Path) -> str:
 
     checkpoint = unet_checkpoint(tmp)
     cache = ScanCache(tmp / "real-cache", make_segmenter("unet", checkpoint), segmenter_hash("unet", checkpoint), 0.3)
-    raw = np.fromfile(SHARED_DATA / "semantickitti_scan" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    raw = np.fromfile(SAMPLES / "semantickitti_scan" / "000000.bin", dtype=np.float32).reshape(-1, 4)
     source = scan_of(np.ascontiguousarray(raw[:, :3]), np.ascontiguousarray(raw[:, 3]), "real/000000")
     return labels_digest([labels_of(cache, source, moved(source, yaw_pose(10.0, 2.0)))])
 
@@ -135,10 +136,10 @@ def label_pair_digests(tmp: Path) -> dict[str, str]:
     koide, av2 = tmp / "koide", tmp / "av2"
     koide.mkdir()
     av2.mkdir()
-    shutil.copy(SHARED_DATA / "hdl32e_pair_koide/small_gicp/source.ply", koide / "0_source.ply")
-    shutil.copy(SHARED_DATA / "hdl32e_pair_koide/small_gicp/target.ply", koide / "1_target.ply")
+    shutil.copy(SAMPLES / "hdl32e_pair_koide/small_gicp/source.ply", koide / "0_source.ply")
+    shutil.copy(SAMPLES / "hdl32e_pair_koide/small_gicp/target.ply", koide / "1_target.ply")
     for index, sweep in enumerate(("315966265259836000", "315966265360032000")):
-        shutil.copy(SHARED_DATA / f"av2_7fab2350_two_sweeps/derived_{sweep}_xyzi_float32.bin", av2 / f"{index}.bin")
+        shutil.copy(SAMPLES / f"av2_7fab2350_two_sweeps/derived_{sweep}_xyzi_float32.bin", av2 / f"{index}.bin")
     checkpoint = unet_checkpoint(tmp)
     digests = {}
     for folder in (koide, av2):

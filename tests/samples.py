@@ -25,6 +25,7 @@ FILES = (
     "av2_7fab2350_two_sweeps/derived_315966265360032000_xyzi_float32.bin",
     "av2_7fab2350_two_sweeps/derived_T_sweep0_sweep1.txt",
     "av2_7fab2350_two_sweeps/derived_city_SE3_egovehicle_at_sweeps.txt",
+    "av2_7fab2350_two_sweeps/city_SE3_egovehicle.feather",
     "av2_7fab2350_two_sweeps/calibration/egovehicle_SE3_sensor.feather",
 )
 
