@@ -59,6 +59,8 @@ def epoch_labels(store_uri: str, epoch: int, seconds: float) -> EpochLabels:
         mean_ar_before=value(row[3]),
         mean_ar_after=value(row[4]),
         seconds=seconds,
+        store=store.uri,
+        store_epoch=epoch,
     )
 
 

@@ -28,3 +28,11 @@ def ema_update(teacher: nn.Module, student: nn.Module, decay: float) -> None:
 def copy_into(teacher: nn.Module, student: nn.Module) -> None:
     """The first progressive stage: the teacher becomes the student."""
     teacher.load_state_dict(student.state_dict())
+
+
+@torch.no_grad()
+def parameter_distance(a: nn.Module, b: nn.Module) -> float:
+    """The L2 distance between two models' parameters (same architecture), over all parameters at once."""
+    b_params = dict(b.named_parameters())
+    total = sum(float(((p - b_params[name]) ** 2).sum()) for name, p in a.named_parameters())
+    return total**0.5

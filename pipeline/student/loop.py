@@ -6,7 +6,8 @@ the teacher is updated (copied from the student while I_max = 1, the first progr
 student afterwards), and the student is validated on the validation split. Checkpoint selection uses the
 validation split only, never training or test poses. ``loop.json`` records finished epochs: a crashed run
 resumes from the last finished one (the labeling job resumes from its commit records, the student from its
-mid-epoch state).
+mid-epoch state). The student trains in this process, or on data-parallel ``ranks`` (``workers.ranks``) that
+read the store epoch themselves.
 
 With ``overlap`` the labeling job of epoch e + 1 runs while the student trains epoch e, labeled by the teacher
 of epoch e (the teacher lags one epoch: epochs 0 and 1 are both labeled by the random init).
@@ -14,39 +15,36 @@ of epoch e (the teacher lags one epoch: epochs 0 and 1 are both labeled by the r
 
 from __future__ import annotations
 
-import csv
-import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.archives.base import Archive
-from pipeline.atomic import atomic_path
 from pipeline.fcgf import ResUNetBN2C, load_checkpoint, save_checkpoint
 from pipeline.pairs import i_max_schedule, limit_per_bin, pairs_of_archive
 from pipeline.scan_cache import ScanCache
 from pipeline.segmentation.base import Segmenter
 from pipeline.student.dataset import Unit
-from pipeline.student.ema import copy_into, ema_update
-from pipeline.student.trainer import StudentConfig, StudentTrainer
+from pipeline.student.run_folder import log_tensorboard, read_records, select_best, update_teacher, write_records
+from pipeline.student.trainer import StudentConfig, StudentEpochLog, StudentTrainer
 from pipeline.supervised import validation_recall
 
 LOOP_STATE = "loop.json"
-EPOCHS_CSV = "epochs.csv"
 
 
 class LoopConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     epochs: int = Field(4, ge=1)
     i_end: int = Field(11, ge=1, description="I_max at the last epoch (EYOC: 30 on KITTI)")
-    ema_decay: float = Field(0.99, ge=0, le=1, description="teacher <- d * teacher + (1 - d) * student")
+    ema_decay: float = Field(
+        0.2, ge=0, le=1, description="teacher <- d * teacher + (1 - d) * student once per epoch (EYOC's scripts: 0.2)"
+    )
     student: StudentConfig = StudentConfig()
     val_pairs_per_bin: int = Field(4, ge=1, description="validation pairs per distance bin (feature-match recall)")
     run_name: str = Field("caesar", pattern=r"^[A-Za-z0-9._-]+$", description="prefix of the teacher versions")
@@ -85,6 +83,19 @@ class EpochLabels:
     mean_ar_before: float
     mean_ar_after: float
     seconds: float
+    store: str = ""  # the store's URI and the epoch in it, for ranks that open the epoch themselves
+    store_epoch: int = -1
+
+
+class Ranks(Protocol):
+    """Data-parallel ranks training the student (``workers.ranks``): the last finished epoch, rank 0's weights."""
+
+    epoch_done: int
+    student: ResUNetBN2C
+
+    def train_epoch(self, student_epoch: int, store_uri: str, store_epoch: int, use_spd: bool) -> StudentEpochLog:
+        """Every rank trains its shard of ``store_epoch`` as student epoch ``student_epoch``."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -107,6 +118,8 @@ class EpochRecord:
     train_seconds: float
     below_confidence: int = 0  # pairs the trainer skipped for a label confidence below min_confidence
     wall_seconds: float = float("nan")  # the epoch's wall time: waiting for its labels, training, validation
+    teacher_step: float = float("nan")  # how far the teacher's update moved it (L2 over its parameters)
+    teacher_distance: float = float("nan")  # the updated teacher's L2 distance from the student
 
 
 def _mean(values: list[float]) -> float:
@@ -126,14 +139,17 @@ class UnsupervisedLoop:
         segmenter: Segmenter | None,
         device: str = "cpu",
         cache: ScanCache | None = None,
+        ranks: Ranks | None = None,
     ) -> None:
+        """``ranks``: train on data-parallel ranks instead of in this process."""
         self.archive, self.out, self.config = archive, Path(out_dir), config
         self.label_epoch, self.segmenter, self.device = label_epoch, segmenter, device
         self.cache = cache  # the scan cache the labeling jobs fill; SPD reads F_sem from it
         for sub in ("teachers", "checkpoints"):
             (self.out / sub).mkdir(parents=True, exist_ok=True)
         semantic_dim = getattr(segmenter, "embedding_dim", None)
-        self.trainer = StudentTrainer(archive, self.out, config.student, semantic_dim, device)
+        self.ranks = ranks
+        self.trainer = None if ranks else StudentTrainer(archive, self.out, config.student, semantic_dim, device)
         val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.student.seed)
         self.val_pairs = limit_per_bin(val, config.val_pairs_per_bin)
         self.records: list[EpochRecord] = self._load_records()
@@ -184,21 +200,15 @@ class UnsupervisedLoop:
         use_spd = not first_stage  # the first stage trains without SPD (the paper)
         logs = []
         for student_epoch in range(epoch * self.config.passes, (epoch + 1) * self.config.passes):
-            if student_epoch <= self.trainer.epoch_done:
+            if student_epoch <= self.epoch_done:
                 continue  # a pass finished before an interruption
-            log = self.trainer.train_epoch(
-                student_epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache
-            )
-            assert log is not None  # no early stop was requested
-            logs.append(log)
+            logs.append(self.train_pass(student_epoch, labels, use_spd))
         teacher, _ = load_checkpoint(self.teacher_path(epoch), self.device)
-        if first_stage:
-            copy_into(teacher, self.trainer.student)
-        else:
-            ema_update(teacher, self.trainer.student, self.config.ema_decay)
+        step, distance = update_teacher(teacher, self.student, first_stage, self.config.ema_decay)
         save_checkpoint(self.teacher_path(epoch + 1), teacher, {"epoch": epoch})
-        rho1, rho5 = self.validate(self.trainer.student)
-        save_checkpoint(self.out / "checkpoints" / f"student-e{epoch:03d}.pt", self.trainer.student, {"epoch": epoch})
+        rho1, rho5 = self.validate(self.student)
+        extra = {"epoch": epoch, "loop_config": self.config.model_dump_json()}  # the recipe travels with the weights
+        save_checkpoint(self.out / "checkpoints" / f"student-e{epoch:03d}.pt", self.student, extra)
         record = EpochRecord(
             epoch=epoch,
             i_max=i_max,
@@ -218,12 +228,40 @@ class UnsupervisedLoop:
             train_seconds=sum(g.seconds for g in logs),
             below_confidence=max((g.below_confidence for g in logs), default=0),
             wall_seconds=time.perf_counter() - start,
+            teacher_step=step,
+            teacher_distance=distance,
         )
         self.records.append(record)
-        self._write_records()
-        self._log_tensorboard(record)
-        self._select_best()
+        write_records(self.out, LOOP_STATE, self.records)
+        log_tensorboard(self.out, record)
+        select_best(self.out / "checkpoints", self.records)
         return record
+
+    @property
+    def student(self) -> ResUNetBN2C:
+        return self.ranks.student if self.ranks is not None else self._trainer.student
+
+    @property
+    def epoch_done(self) -> int:
+        """The last finished student epoch (pass)."""
+        return self.ranks.epoch_done if self.ranks is not None else self._trainer.epoch_done
+
+    @property
+    def _trainer(self) -> StudentTrainer:
+        assert self.trainer is not None
+        return self.trainer
+
+    def train_pass(self, student_epoch: int, labels: EpochLabels, use_spd: bool) -> StudentEpochLog:
+        """One student pass over the labels, here or on the ranks."""
+        if self.ranks is not None:
+            if not labels.store:
+                raise ValueError("data-parallel ranks read the store epoch themselves: the labels need its URI")
+            return self.ranks.train_epoch(student_epoch, labels.store, labels.store_epoch, use_spd)
+        log = self._trainer.train_epoch(
+            student_epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache
+        )
+        assert log is not None  # no early stop was requested
+        return log
 
     def validate(self, model: ResUNetBN2C) -> tuple[float, float]:
         """Mean top-1 / top-5 feature-match recall on the validation pairs (their poses are the only GT used)."""
@@ -232,35 +270,5 @@ class UnsupervisedLoop:
     def best_checkpoint(self) -> Path:
         return self.out / "checkpoints" / "best.pt"
 
-    def _select_best(self) -> None:
-        """best.pt = the student epoch with the highest validation rho_5 (ties: the later epoch); the last epoch
-        when no epoch has a validation score (an archive without validation pairs)."""
-        scored = [r for r in self.records if not math.isnan(r.val_rho5)]
-        best = max(scored, key=lambda r: (r.val_rho5, r.epoch)) if scored else self.records[-1]
-        source = self.out / "checkpoints" / f"student-e{best.epoch:03d}.pt"
-        with atomic_path(self.best_checkpoint()) as tmp:
-            tmp.write_bytes(source.read_bytes())
-
-    def _write_records(self) -> None:
-        rows = [asdict(r) for r in self.records]
-        with atomic_path(self.out / EPOCHS_CSV) as tmp, tmp.open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        with atomic_path(self.out / LOOP_STATE) as tmp:
-            tmp.write_text(json.dumps({"records": rows, "written_at": time.time()}, indent=1))
-
-    def _log_tensorboard(self, record: EpochRecord) -> None:
-        from tensorboardX import SummaryWriter
-
-        with SummaryWriter(str(self.out / "tensorboard")) as writer:
-            for name, value in asdict(record).items():
-                numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
-                if numeric and name != "epoch" and math.isfinite(value):
-                    writer.add_scalar(name, value, record.epoch)
-
     def _load_records(self) -> list[EpochRecord]:
-        path = self.out / LOOP_STATE
-        if not path.exists():
-            return []
-        return [EpochRecord(**row) for row in json.loads(path.read_text())["records"]]
+        return [EpochRecord(**row) for row in read_records(self.out, LOOP_STATE)]

@@ -2,18 +2,25 @@
 
 The student and SPD's decoder f_theta share one SGD optimiser. Progress inside an epoch is checkpointed as
 ``{unit: rows consumed}`` (see ``dataset``), so a killed trainer resumes the epoch where it stopped.
+
+Data-parallel: with ``world_size`` > 1 (a torch.distributed group already joined) each rank reads its shard of the
+epoch's units, the step's gradients are all-reduced (``collectives``), every rank's progress is gathered into the
+one state file that rank 0 writes, and the state is broadcast from rank 0 at start. A pair's augmentation and
+loss sampling are seeded by its id, so a step is the same whichever rank, batch or resume trains the pair.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+import zlib
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from pydantic import BaseModel, ConfigDict, Field
 from torch.utils.data import DataLoader
 
@@ -24,6 +31,7 @@ from pipeline.geometry import transform_points
 from pipeline.scan_cache import ScanCache, embeddings_at
 from pipeline.segmentation.base import Segmenter
 from pipeline.sparse import SparseTensor, voxelize
+from pipeline.student import collectives
 from pipeline.student.dataset import LabeledScanPair, LabelStoreDataset, Unit, collate_pairs
 from pipeline.student.spd import SpdConfig, SpdDecoder, spd_loss
 from pipeline.supervised import AugmentConfig, augment_pair
@@ -75,6 +83,7 @@ class _Item:
     spd_src: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # voxel rows, F_sem, weights
     spd_tgt: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     radius: float  # positive radius after the augmentation's scale
+    generator: torch.Generator  # the pair's own sampling of L_reg's and L_SPD's points
 
 
 class StudentTrainer:
@@ -87,9 +96,13 @@ class StudentTrainer:
         config: StudentConfig,
         semantic_dim: int | None,
         device: str = "cpu",
+        rank: int = 0,
+        world_size: int = 1,
     ) -> None:
+        """``rank`` / ``world_size`` > 1: a data-parallel rank of a joined torch.distributed group."""
         self.archive, self.out_dir, self.config = archive, Path(out_dir), config
         self.device = torch.device(device)
+        self.rank, self.world_size = rank, world_size
         self.out_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(config.seed)
         self.student = ResUNetBN2C(config.fcgf).to(self.device)
@@ -103,26 +116,48 @@ class StudentTrainer:
         self.epoch_done = -1  # last finished epoch
         self.consumed: dict[Unit, int] = {}  # progress inside the running epoch
         self.running_epoch: int | None = None
-        self.trained_pair_ids: list[str] = []  # pairs trained on by the last train_epoch call, in order
-        if self.state_path.exists():
-            self._load()
+        self.trained_pair_ids: list[str] = []  # pairs this rank trained on in the last train_epoch call, in order
+        if self.rank == 0 and self.state_path.exists():
+            self._apply(torch.load(self.state_path, map_location=self.device, weights_only=True))
+        if self.world_size > 1:  # every rank starts from rank 0's state (its file need not be shared)
+            payload = [_to_cpu(self._payload()) if self.rank == 0 else None]
+            dist.broadcast_object_list(payload, src=0, device=self._collective_device)
+            assert payload[0] is not None
+            self._apply(payload[0])
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def _collective_device(self) -> torch.device:
+        return self.device if self.device.type == "cuda" else torch.device("cpu")
 
     # --- state ---------------------------------------------------------------------------------------------
     def _save(self) -> None:
-        payload = {
+        """Every rank calls it at the same step; rank 0 writes the state with all ranks' progress."""
+        consumed = dict(self.consumed)
+        if self.distributed:
+            gathered: list[dict[Unit, int] | None] = [None] * self.world_size
+            dist.all_gather_object(gathered, consumed)
+            consumed = {unit: rows for part in gathered for unit, rows in (part or {}).items()}
+        if self.rank == 0:
+            with atomic_path(self.state_path) as tmp:
+                torch.save(self._payload(consumed), tmp)
+
+    def _payload(self, consumed: dict[Unit, int] | None = None) -> dict[str, Any]:
+        consumed = self.consumed if consumed is None else consumed
+        return {
             "student": self.student.state_dict(),
             "decoder": self.decoder.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "epoch_done": self.epoch_done,
             "running_epoch": -1 if self.running_epoch is None else self.running_epoch,
-            "consumed": [[file, group, rows] for (file, group), rows in sorted(self.consumed.items())],
+            "consumed": [[file, group, rows] for (file, group), rows in sorted(consumed.items())],
         }
-        with atomic_path(self.state_path) as tmp:
-            torch.save(payload, tmp)
 
-    def _load(self) -> None:
-        payload = torch.load(self.state_path, map_location=self.device, weights_only=True)
+    def _apply(self, payload: dict[str, Any]) -> None:
         self.student.load_state_dict(payload["student"])
         self.decoder.load_state_dict(payload["decoder"])
         self.optimizer.load_state_dict(payload["optimizer"])
@@ -154,26 +189,28 @@ class StudentTrainer:
             self.running_epoch, self.consumed = epoch, {}
         use_spd = use_spd and cfg.spd.enabled and segmenter is not None
         dataset = LabelStoreDataset(
-            units, read_unit, self.archive, epoch, cfg.seed, consumed=self.consumed, min_confidence=cfg.min_confidence
-        )
+            units, read_unit, self.archive, epoch, cfg.seed, self.rank, self.world_size, self.consumed,
+            cfg.min_confidence,
+        )  # fmt: skip
         loader = DataLoader(
             dataset, batch_size=cfg.batch_size, collate_fn=collate_pairs, num_workers=cfg.loader_workers
         )
-        rng = np.random.default_rng([cfg.seed, epoch, sum(self.consumed.values())])
-        generator = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
-        self.student.train()
-        self.decoder.train()
         pairs = skipped = steps = below = 0
         self.trained_pair_ids = []
         reg_total = spd_total = 0.0
-        for batch in loader:
-            items = [self._item(p, rng, segmenter if use_spd else None, cache) for p in batch if p.source is not None]
-            skipped += len(batch) - len(items)
+        for batch in self._batches(loader):
+            trained = [p for p in batch if p.source is not None]
+            skipped += len(batch) - len(trained)
             below += sum(p.below_confidence for p in batch)
-            self.trained_pair_ids.extend(p.pair_id for p in batch if p.source is not None)
-            if items:
-                reg, spd = self._step(items, generator, use_spd)
-                reg_total, spd_total, pairs, steps = reg_total + reg, spd_total + spd, pairs + len(items), steps + 1
+            self.trained_pair_ids.extend(p.pair_id for p in trained)
+            n, reg_sum, spd_sum = self.step_pairs(epoch, trained, segmenter, use_spd, cache)
+            if n:
+                reg_total, spd_total, pairs, steps = (
+                    reg_total + reg_sum / n,
+                    spd_total + spd_sum / n,
+                    pairs + n,
+                    steps + 1,
+                )
             for p in batch:
                 self.consumed[p.unit] = max(self.consumed.get(p.unit, 0), p.row + 1)
             if steps and steps % cfg.checkpoint_every == 0:
@@ -182,6 +219,9 @@ class StudentTrainer:
                 self._save()
                 return None
         self.scheduler.step()
+        if self.distributed:
+            collectives.average_buffers(self.student, self.world_size)
+            skipped, below = (int(x) for x in self._sum([skipped, below]))
         self.epoch_done, self.running_epoch, self.consumed = epoch, None, {}
         self._save()
         n = max(steps, 1)
@@ -190,11 +230,44 @@ class StudentTrainer:
             time.perf_counter() - start, below,
         )  # fmt: skip
 
-    def _item(
-        self, pair: LabeledScanPair, rng: np.random.Generator, segmenter: Segmenter | None, cache: ScanCache | None
-    ) -> _Item:
+    def _batches(self, loader: DataLoader[LabeledScanPair]) -> Iterator[list[LabeledScanPair]]:
+        """The loader's batches; across ranks, one (possibly empty) batch per step until every shard is done."""
+        if not self.distributed:
+            yield from loader
+            return
+        batches = iter(loader)
+        while True:
+            batch = next(batches, None)
+            if not collectives.any_active(batch is not None, self._collective_device):
+                return
+            yield batch or []
+
+    def _sum(self, values: list[float]) -> list[float]:
+        buffer = torch.tensor(values, dtype=torch.float64, device=self._collective_device)
+        dist.all_reduce(buffer)
+        return [float(v) for v in buffer.tolist()]
+
+    def step_pairs(
+        self,
+        epoch: int,
+        pairs: Sequence[LabeledScanPair],
+        segmenter: Segmenter | None,
+        use_spd: bool,
+        cache: ScanCache | None = None,
+    ) -> tuple[int, float, float]:
+        """One optimiser step on this rank's ``pairs`` (with labels) of student epoch ``epoch``, the step of every
+        rank at once; returns (pairs, sum of L_reg, sum of L_SPD) over the ranks."""
+        use_spd = use_spd and self.config.spd.enabled and segmenter is not None
+        self.student.train()
+        self.decoder.train()
+        items = [self._item(p, epoch, segmenter if use_spd else None, cache) for p in pairs]
+        return self._step(items, use_spd)
+
+    def _item(self, pair: LabeledScanPair, epoch: int, segmenter: Segmenter | None, cache: ScanCache | None) -> _Item:
         assert pair.source is not None and pair.target is not None
         cfg = self.config
+        pair_seed = zlib.crc32(pair.pair_id.encode())
+        rng = np.random.default_rng([cfg.seed, epoch, pair_seed])
         src, tgt, T, scale = augment_pair(
             pair.source.points, pair.target.points, pair.T_target_source, cfg.augment, rng
         )
@@ -220,12 +293,15 @@ class StudentTrainer:
             spd_src,
             spd_tgt,
             cfg.loss.positive_radius_m * scale,
+            torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 2**32 + pair_seed),
         )
 
-    def _step(self, items: list[_Item], generator: torch.Generator, use_spd: bool) -> tuple[float, float]:
-        """One optimiser step on a batch of pairs; returns (mean L_reg, mean L_SPD)."""
+    def _step(self, items: list[_Item], use_spd: bool) -> tuple[int, float, float]:
+        """One optimiser step on the batch's pairs (of every rank): the gradient of the mean over the pairs of
+        L_reg + w * L_SPD. Returns (pairs, sum of L_reg, sum of L_SPD) over the ranks; no step with no pairs."""
         cfg, dev = self.config, self.device
         reg_terms, spd_terms = [], []
+        self.optimizer.zero_grad(set_to_none=True)
         for item in items:
             # both clouds of a pair in one forward pass, as batch items 0 and 1
             coords_tgt = item.coords_tgt.clone()
@@ -237,26 +313,49 @@ class StudentTrainer:
             loss_cfg = cfg.loss.model_copy(update={"positive_radius_m": item.radius})
             reg = hardest_contrastive_loss(
                 f_src, f_tgt, item.points_src_in_tgt.to(dev), item.points_tgt.to(dev), item.pairs.to(dev),
-                loss_cfg, generator,
+                loss_cfg, item.generator,
             ).total  # fmt: skip
             reg_terms.append(reg)
             if use_spd:
                 offset = len(item.coords_src)
                 spd = sum(
                     (
-                        spd_loss(self.decoder, out, rows.to(dev) + shift, emb.to(dev), w.to(dev), generator)
+                        spd_loss(self.decoder, out, rows.to(dev) + shift, emb.to(dev), w.to(dev), item.generator)
                         for (rows, emb, w), shift in ((item.spd_src, 0), (item.spd_tgt, offset))
                     ),
                     start=torch.zeros((), device=dev),
                 )
                 spd_terms.append(spd)
-        loss_reg = torch.stack(reg_terms).mean()
-        loss_spd = torch.stack(spd_terms).mean() if spd_terms else torch.zeros((), device=dev)
-        loss = loss_reg + cfg.spd.weight * loss_spd
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
-        return float(loss_reg.item()), float(loss_spd.item())
+        reg_sum = torch.stack(reg_terms).sum() if reg_terms else torch.zeros((), device=dev)
+        spd_sum = torch.stack(spd_terms).sum() if spd_terms else torch.zeros((), device=dev)
+        n = len(items)
+        if not self.distributed:
+            if n:
+                ((reg_sum + cfg.spd.weight * spd_sum) / n).backward()
+                self.optimizer.step()
+            return n, float(reg_sum.item()), float(spd_sum.item())
+        if n:
+            (reg_sum + cfg.spd.weight * spd_sum).backward()
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
+        sums = [n, reg_sum.item(), spd_sum.item()]
+        total, reg_all, spd_all = collectives.reduce_step(params, sums, self._collective_device)
+        if total:
+            for p in params:
+                if p.grad is not None:
+                    p.grad.div_(total)
+            self.optimizer.step()
+        return int(total), reg_all, spd_all
+
+
+def _to_cpu(value: Any) -> Any:
+    """A state payload with its tensors on the CPU (broadcast between ranks on different devices)."""
+    if isinstance(value, torch.Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {k: _to_cpu(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_to_cpu(v) for v in value]
+    return value
 
 
 def _spd_targets(

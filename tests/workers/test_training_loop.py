@@ -105,7 +105,7 @@ def test_the_overlapped_loop_labels_each_epoch_with_the_previous_teacher(
     assert all(r.pairs_ok > 0 and r.wall_seconds > 0 for r in records)
     for epoch in range(4):
         load_checkpoint(tmp_path / "run" / "teachers" / f"teacher-e{epoch:03d}.pt")
-    assert loop.trainer.epoch_done == 5
+    assert loop.epoch_done == 5
 
 
 def test_an_interrupted_epoch_resumes_without_repeating_or_skipping(
