@@ -81,7 +81,7 @@ def train_row(task: dict[str, Any]) -> dict[str, Any]:
     from pipeline.student.trainer import StudentConfig
     from pipeline.supervised import AugmentConfig
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
-    from service.cli_train import run_training
+    from service.cli_train import TrainingRun, run_training
 
     row = Row(**task["row"])
     out = Path(task["out"])
@@ -112,7 +112,7 @@ def train_row(task: dict[str, Any]) -> dict[str, Any]:
         run_name=folder_name(task["name"]),
         overlap=row.overlap,
     )
-    records = run_training(spec, out, config, "cpu", None, None, task["workers"], "local")
+    records = run_training(TrainingRun(spec, out, config, workers=task["workers"]))
     # the epochs' own wall times: a loop resumed after an interruption still counts every epoch once
     return {"records": [asdict(r) for r in records], "loop_seconds": sum(r.wall_seconds for r in records)}
 

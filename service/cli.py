@@ -11,6 +11,7 @@ import typer
 from service.cli_cache import cache_app
 from service.cli_common import open_archive_option, select_sequences
 from service.cli_demo import register as register_demo_command
+from service.cli_fit import register as register_fit_command
 from service.cli_label_pair import register as register_label_pair_command
 from service.cli_seg import seg_app
 from service.cli_service import register as register_service_commands
@@ -31,6 +32,7 @@ app.add_typer(seg_app, name="seg", help="the frozen segmentation model: train an
 app.add_typer(cache_app, name="cache", help="the scan cache: build it for an archive, its statistics")
 register_service_commands(app)  # serve, label, jobs, store
 register_train_command(app)  # train: the unsupervised loop
+register_fit_command(app)  # fit: a student from a label store
 register_demo_command(app)  # demo: the whole product on the embedded default
 register_label_pair_command(app)  # label-pair: one pair, the stage table
 

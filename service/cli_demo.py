@@ -121,7 +121,7 @@ def demo(
     from pipeline.synth.archive import KITTI_DIR, SynthConfig, SynthSequence
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
     from service.cli import _synthesize
-    from service.cli_train import evaluate_run, run_training
+    from service.cli_train import TrainingRun, evaluate_run, run_training
 
     stage = Stages(5)
     out = out.resolve()
@@ -173,7 +173,7 @@ def demo(
     with background_service(out, out, run, token) as url:
         typer.echo(f"labeling service at {url} (dashboard: {url}/ui, docs: {url}/docs; log: {out / 'service.log'})")
         stage(f"{epochs} epochs of the loop: label over HTTP, train the student, update the teacher")
-        records = run_training(spec, run, config, "cpu", url, token, None, "local", elapsed=stage.elapsed)
+        records = run_training(TrainingRun(spec, run, config, url=url, token=token), elapsed=stage.elapsed)
     stage("the test-split evaluation (student, random init, FPFH) and the plots")
     baselines = {"random init": str(run / "teachers" / "teacher-e000.pt"), "FPFH": "fpfh"}
     evaluate_run(spec, run, records, eval_pairs_per_bin, max_iterations, "cpu", seed, baselines=baselines)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -12,7 +13,7 @@ import typer
 from service.cli_common import open_archive_option, parse_options
 
 if TYPE_CHECKING:
-    from pipeline.student.loop import EpochRecord, LoopConfig
+    from pipeline.student.loop import EpochRecord, LoopConfig, UnsupervisedLoop
     from schemas.jobs import JobSpec
 
 
@@ -61,6 +62,14 @@ def train(
         bool, typer.Option(help="label epoch e+1 with epoch e's teacher while the student trains epoch e")
     ] = False,
     seed: Annotated[int, typer.Option()] = 0,
+    ema_decay: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="the teacher's EMA decay, once per epoch (EYOC's scripts: 0.2)")
+    ] = 0.2,
+    processes: Annotated[int, typer.Option(min=1, help="data-parallel student ranks on this machine")] = 1,
+    train_workers: Annotated[
+        int | None, typer.Option(min=1, help="data-parallel student ranks as actors on the Ray of --ray-address")
+    ] = None,
+    gpus_per_worker: Annotated[float, typer.Option(min=0.0, help="GPUs per Ray student rank")] = 0.0,
 ) -> None:
     """Train a student FCGF without poses: teacher labels -> store -> student -> EMA teacher, epoch by epoch."""
     from pydantic import ValidationError
@@ -86,6 +95,7 @@ def train(
             run_name=f"{out.name}-{labeler}",
             passes=passes,
             overlap=overlap,
+            ema_decay=ema_decay,
         )
         spec = JobSpec(
             dataset=dataset,
@@ -104,27 +114,40 @@ def train(
         )
     except ValidationError as error:
         raise typer.BadParameter(str(error)) from None
-    records = run_training(spec, out, config, device, url, token, workers, ray_address)
+    run = TrainingRun(
+        spec, out, config, device, url, token, workers, ray_address, processes, train_workers, gpus_per_worker
+    )
+    records = run_training(run)
     evaluate_run(spec, out, records, eval_pairs_per_bin, max_iterations, device, seed)
 
 
-def run_training(
-    spec: JobSpec,
-    out: Path,
-    config: LoopConfig,
-    device: str,
-    url: str | None,
-    token: str | None,
-    workers: int | None,
-    ray_address: str,
-    elapsed: Callable[[], str] | None = None,
-) -> list[EpochRecord]:
+@dataclass(frozen=True)
+class TrainingRun:
+    """One ``caesar train`` run: the labeling job, the run folder, the loop's recipe, where labels and the student's
+    ranks come from."""
+
+    spec: JobSpec
+    out: Path
+    config: LoopConfig
+    device: str = "cpu"
+    url: str | None = None  # label through this running service instead of in-process
+    token: str | None = None
+    workers: int | None = None  # labeler actors (default: one per CPU)
+    ray_address: str = "local"
+    processes: int = 1  # data-parallel student ranks on this machine
+    train_workers: int | None = None  # data-parallel student ranks as Ray actors
+    gpus_per_worker: float = 0.0
+
+
+def run_training(run: TrainingRun, elapsed: Callable[[], str] | None = None) -> list[EpochRecord]:
     """The loop with labeling in-process (local Ray / a cluster) or through a running service; ``elapsed``
     prefixes each epoch's line (the demo's clock)."""
     from pipeline.labeler.base import LabelerOptionsError, labeler_config
     from pipeline.segmentation.base import SegmenterError, make_segmenter
     from pipeline.student.loop import UnsupervisedLoop
+    from workers.ranks import RankSetup, start_ranks
 
+    spec, out, config, device = run.spec, run.out, run.config, run.device
     try:
         labeler_config(spec.labeler, spec.labeler_options)
     except LabelerOptionsError as error:
@@ -136,22 +159,36 @@ def run_training(
             semantics = make_segmenter(spec.segmenter.name, spec.segmenter.checkpoint, device)
         except (SegmenterError, ValueError, OSError) as error:
             raise typer.BadParameter(str(error), param_hint="--segmenter/--segmenter-checkpoint") from None
-    if url is not None:
+    if run.url is not None:
         from service.client import service_labeling
 
-        label_epoch = service_labeling(spec, url, token)
+        label_epoch = service_labeling(spec, run.url, run.token)
     else:
-        from workers.cluster import connect
         from workers.training import in_process_labeling
 
-        connect(ray_address)
-        label_epoch = in_process_labeling(spec, num_workers=workers)
+        label_epoch = in_process_labeling(spec, num_workers=run.workers)
+    if run.url is None or run.train_workers is not None:
+        from workers.cluster import connect
+
+        connect(run.ray_address)
     cache = None
     if semantics is not None and spec.cache is not None:
         from workers.actors import job_cache
 
         cache = job_cache(spec, semantics, config.student.fcgf.voxel_size)  # the entries the labeling jobs write
-    loop = UnsupervisedLoop(archive, out, config, label_epoch, semantics, device, cache=cache)
+    setup = RankSetup(spec, str(out.resolve()), config.student, device)
+    ranks = start_ranks(setup, run.processes, run.train_workers, run.gpus_per_worker)
+    try:
+        loop = UnsupervisedLoop(archive, out, config, label_epoch, semantics, device, cache=cache, ranks=ranks)
+        return _run_loop(loop, config, elapsed)
+    finally:
+        if ranks is not None:
+            ranks.close()
+
+
+def _run_loop(loop: UnsupervisedLoop, config: LoopConfig, elapsed: Callable[[], str] | None) -> list[EpochRecord]:
+    """The loop with one line per epoch."""
+    out = loop.out
     if loop.next_epoch:
         typer.echo(f"resuming {out} at epoch {loop.next_epoch}")
 
@@ -163,7 +200,8 @@ def run_training(
             + f"epoch {r.epoch}: I_max {r.i_max}, {r.pairs_ok}/{r.pairs} pairs labeled, tIR {100 * r.tir:.1f} %, "
             f"{ar}, L_reg {r.loss_reg:.3f}, {spd}, "
             f"val rho1/rho5 {r.val_rho1:.3f}/{r.val_rho5:.3f}, labeling {r.label_seconds:.0f} s, "
-            f"training {r.train_seconds:.0f} s, epoch {r.wall_seconds:.0f} s, teacher {r.teacher_update}"
+            f"training {r.train_seconds:.0f} s, epoch {r.wall_seconds:.0f} s, teacher {r.teacher_update} "
+            f"(moved {r.teacher_step:.3f}, {r.teacher_distance:.3f} from the student)"
             + (
                 f", {r.below_confidence} pairs below confidence {config.student.min_confidence} skipped"
                 if config.student.min_confidence > 0

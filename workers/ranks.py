@@ -108,7 +108,8 @@ def _serve(setup: RankSetup, rank: int, world_size: int, init_method: str, conn:
     torch.set_num_threads(setup.threads)
     try:
         device = rank_device(setup.device, rank)
-        init_group(init_method, rank, world_size, device)
+        own_gpu = torch.cuda.is_available() and torch.cuda.device_count() >= world_size
+        init_group(init_method, rank, world_size, device, own_gpu)
         worker = RankWorker(setup, rank, world_size, device)
         conn.send(("ok", worker.state()))
         while (message := conn.recv())[0] == "train":
@@ -197,7 +198,8 @@ class RayRanks(_Ranks):
         actor: Any = ray.remote(_RankActor).options(num_cpus=1, num_gpus=gpus_per_worker)
         self.actors: list[Any] = [actor.remote() for _ in range(world_size)]
         init_method = ray.get(self.actors[0].address.remote())
-        started = [a.start.remote(setup, r, world_size, init_method) for r, a in enumerate(self.actors)]
+        own_gpu = gpus_per_worker >= 1  # fractional GPUs share a card: gloo
+        started = [a.start.remote(setup, r, world_size, init_method, own_gpu) for r, a in enumerate(self.actors)]
         self._update(*self._get(started)[0])
 
     def train_epoch(self, student_epoch: int, store_uri: str, store_epoch: int, use_spd: bool) -> StudentEpochLog:
@@ -231,11 +233,11 @@ class _RankActor:
         return f"tcp://{ray.util.get_node_ip_address()}:{free_port()}"
 
     def start(
-        self, setup: RankSetup, rank: int, world_size: int, init_method: str
+        self, setup: RankSetup, rank: int, world_size: int, init_method: str, own_gpu: bool
     ) -> tuple[int, dict[str, Any] | None]:
         torch.set_num_threads(setup.threads)
         device = "cuda:0" if setup.device.startswith("cuda") else setup.device
-        init_group(init_method, rank, world_size, device)
+        init_group(init_method, rank, world_size, device, own_gpu)
         self.worker = RankWorker(setup, rank, world_size, device)
         return self.worker.state()
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from pipeline.student.loop import EpochLabels, LabelRequest
+from pipeline.student.loop import LabelRequest
+from pipeline.student.side import EpochLabels
 from schemas.jobs import JobProgress, JobSpec, PairSelection, TeacherSpec
 from workers.store import open_store
 

@@ -16,23 +16,22 @@ of epoch e (the teacher lags one epoch: epochs 0 and 1 are both labeled by the r
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.archives.base import Archive
-from pipeline.fcgf import ResUNetBN2C, load_checkpoint, save_checkpoint
-from pipeline.pairs import i_max_schedule, limit_per_bin, pairs_of_archive
+from pipeline.fcgf import ResUNetBN2C, save_checkpoint
+from pipeline.pairs import i_max_schedule
 from pipeline.scan_cache import ScanCache
 from pipeline.segmentation.base import Segmenter
-from pipeline.student.dataset import Unit
-from pipeline.student.run_folder import log_tensorboard, read_records, select_best, update_teacher, write_records
-from pipeline.student.trainer import StudentConfig, StudentEpochLog, StudentTrainer
+from pipeline.student.run_folder import log_tensorboard, read_records, select_best, write_records
+from pipeline.student.side import EpochLabels, Ranks, StudentSide
+from pipeline.student.trainer import StudentConfig, StudentTrainer
 from pipeline.supervised import validation_recall
 
 LOOP_STATE = "loop.json"
@@ -72,33 +71,6 @@ class LabelRequest:
 
 
 @dataclass(frozen=True)
-class EpochLabels:
-    """A committed store epoch as the loop consumes it, with its quality aggregates (NaN when unknown)."""
-
-    units: Sequence[Unit]
-    read_unit: Callable[..., Any]
-    pairs: int
-    pairs_ok: int
-    mean_gt_inlier_ratio: float  # tIR: the labels' inlier ratio under ground truth (monitoring only)
-    mean_ar_before: float
-    mean_ar_after: float
-    seconds: float
-    store: str = ""  # the store's URI and the epoch in it, for ranks that open the epoch themselves
-    store_epoch: int = -1
-
-
-class Ranks(Protocol):
-    """Data-parallel ranks training the student (``workers.ranks``): the last finished epoch, rank 0's weights."""
-
-    epoch_done: int
-    student: ResUNetBN2C
-
-    def train_epoch(self, student_epoch: int, store_uri: str, store_epoch: int, use_spd: bool) -> StudentEpochLog:
-        """Every rank trains its shard of ``store_epoch`` as student epoch ``student_epoch``."""
-        ...
-
-
-@dataclass(frozen=True)
 class EpochRecord:
     epoch: int
     i_max: int
@@ -122,11 +94,6 @@ class EpochRecord:
     teacher_distance: float = float("nan")  # the updated teacher's L2 distance from the student
 
 
-def _mean(values: list[float]) -> float:
-    """The passes' mean; NaN when no pass ran in this process (all finished before an interruption)."""
-    return sum(values) / len(values) if values else float("nan")
-
-
 class UnsupervisedLoop:
     """Owns a run folder: teachers/, the student state, student checkpoints, epochs.csv, loop.json."""
 
@@ -145,13 +112,10 @@ class UnsupervisedLoop:
         self.archive, self.out, self.config = archive, Path(out_dir), config
         self.label_epoch, self.segmenter, self.device = label_epoch, segmenter, device
         self.cache = cache  # the scan cache the labeling jobs fill; SPD reads F_sem from it
-        for sub in ("teachers", "checkpoints"):
-            (self.out / sub).mkdir(parents=True, exist_ok=True)
-        semantic_dim = getattr(segmenter, "embedding_dim", None)
-        self.ranks = ranks
-        self.trainer = None if ranks else StudentTrainer(archive, self.out, config.student, semantic_dim, device)
-        val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.student.seed)
-        self.val_pairs = limit_per_bin(val, config.val_pairs_per_bin)
+        self.side = StudentSide(
+            archive, self.out, config.student, segmenter, device, cache, ranks, config.passes, config.ema_decay,
+            config.val_pairs_per_bin,
+        )  # fmt: skip
         self.records: list[EpochRecord] = self._load_records()
 
     @property
@@ -162,7 +126,7 @@ class UnsupervisedLoop:
         return i_max_schedule(epoch, self.config.epochs, self.config.i_end)
 
     def teacher_path(self, epoch: int) -> Path:
-        return self.out / "teachers" / f"teacher-e{epoch:03d}.pt"
+        return self.side.teacher_path(epoch)
 
     def teacher_version(self, epoch: int) -> str:
         return f"{self.config.run_name}-e{epoch:03d}"
@@ -198,38 +162,28 @@ class UnsupervisedLoop:
         i_max = self.i_max(epoch)
         first_stage = i_max == 1
         use_spd = not first_stage  # the first stage trains without SPD (the paper)
-        logs = []
-        for student_epoch in range(epoch * self.config.passes, (epoch + 1) * self.config.passes):
-            if student_epoch <= self.epoch_done:
-                continue  # a pass finished before an interruption
-            logs.append(self.train_pass(student_epoch, labels, use_spd))
-        teacher, _ = load_checkpoint(self.teacher_path(epoch), self.device)
-        step, distance = update_teacher(teacher, self.student, first_stage, self.config.ema_decay)
-        save_checkpoint(self.teacher_path(epoch + 1), teacher, {"epoch": epoch})
-        rho1, rho5 = self.validate(self.student)
-        extra = {"epoch": epoch, "loop_config": self.config.model_dump_json()}  # the recipe travels with the weights
-        save_checkpoint(self.out / "checkpoints" / f"student-e{epoch:03d}.pt", self.student, extra)
+        got = self.side.epoch(epoch, labels, use_spd, first_stage, self.config.model_dump_json())
         record = EpochRecord(
             epoch=epoch,
             i_max=i_max,
             teacher_version=self.label_request(epoch).teacher_version,
             teacher_update="copy" if first_stage else "ema",
-            spd=use_spd and any(g.loss_spd == g.loss_spd for g in logs),
+            spd=got.spd,
             pairs=labels.pairs,
             pairs_ok=labels.pairs_ok,
             tir=labels.mean_gt_inlier_ratio,
             ar_before=labels.mean_ar_before,
             ar_after=labels.mean_ar_after,
-            loss_reg=_mean([g.loss_reg for g in logs]),
-            loss_spd=_mean([g.loss_spd for g in logs]),
-            val_rho1=rho1,
-            val_rho5=rho5,
+            loss_reg=got.loss_reg,
+            loss_spd=got.loss_spd,
+            val_rho1=got.val_rho1,
+            val_rho5=got.val_rho5,
             label_seconds=labels.seconds,
-            train_seconds=sum(g.seconds for g in logs),
-            below_confidence=max((g.below_confidence for g in logs), default=0),
+            train_seconds=got.train_seconds,
+            below_confidence=got.below_confidence,
             wall_seconds=time.perf_counter() - start,
-            teacher_step=step,
-            teacher_distance=distance,
+            teacher_step=got.teacher_step,
+            teacher_distance=got.teacher_distance,
         )
         self.records.append(record)
         write_records(self.out, LOOP_STATE, self.records)
@@ -239,33 +193,19 @@ class UnsupervisedLoop:
 
     @property
     def student(self) -> ResUNetBN2C:
-        return self.ranks.student if self.ranks is not None else self._trainer.student
+        return self.side.student
 
     @property
     def epoch_done(self) -> int:
-        """The last finished student epoch (pass)."""
-        return self.ranks.epoch_done if self.ranks is not None else self._trainer.epoch_done
+        return self.side.epoch_done
 
     @property
-    def _trainer(self) -> StudentTrainer:
-        assert self.trainer is not None
-        return self.trainer
-
-    def train_pass(self, student_epoch: int, labels: EpochLabels, use_spd: bool) -> StudentEpochLog:
-        """One student pass over the labels, here or on the ranks."""
-        if self.ranks is not None:
-            if not labels.store:
-                raise ValueError("data-parallel ranks read the store epoch themselves: the labels need its URI")
-            return self.ranks.train_epoch(student_epoch, labels.store, labels.store_epoch, use_spd)
-        log = self._trainer.train_epoch(
-            student_epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache
-        )
-        assert log is not None  # no early stop was requested
-        return log
+    def trainer(self) -> StudentTrainer | None:
+        return self.side.trainer
 
     def validate(self, model: ResUNetBN2C) -> tuple[float, float]:
         """Mean top-1 / top-5 feature-match recall on the validation pairs (their poses are the only GT used)."""
-        return validation_recall(model, self.archive, self.val_pairs, self.device)
+        return validation_recall(model, self.archive, self.side.val_pairs, self.device)
 
     def best_checkpoint(self) -> Path:
         return self.out / "checkpoints" / "best.pt"

@@ -12,6 +12,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from pipeline.atomic import atomic_path
 from pipeline.fcgf import ResUNetBN2C
 from pipeline.student.ema import copy_into, ema_update, parameter_distance
@@ -57,6 +59,7 @@ def select_best(checkpoints: Path, records: Sequence[Any]) -> Path:
     return checkpoints / "best.pt"
 
 
+@torch.no_grad()
 def update_teacher(teacher: ResUNetBN2C, student: ResUNetBN2C, copy: bool, decay: float) -> tuple[float, float]:
     """The teacher's epoch update (a copy, or the EMA with ``decay``); returns (how far the teacher moved, how far
     it stays from the student), L2 distances over the parameters."""

@@ -71,6 +71,7 @@ class StudentEpochLog:
     loss_spd: float  # NaN when SPD was off
     seconds: float
     below_confidence: int = 0  # of the skipped rows, those whose confidence is below min_confidence
+    reduce_seconds: float = 0.0  # this rank's time in the step's collectives (with waiting for the other ranks)
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,7 @@ class StudentTrainer:
         self.consumed: dict[Unit, int] = {}  # progress inside the running epoch
         self.running_epoch: int | None = None
         self.trained_pair_ids: list[str] = []  # pairs this rank trained on in the last train_epoch call, in order
+        self.reduce_seconds = 0.0  # of the last train_epoch call
         if self.rank == 0 and self.state_path.exists():
             self._apply(torch.load(self.state_path, map_location=self.device, weights_only=True))
         if self.world_size > 1:  # every rank starts from rank 0's state (its file need not be shared)
@@ -131,7 +133,7 @@ class StudentTrainer:
 
     @property
     def _collective_device(self) -> torch.device:
-        return self.device if self.device.type == "cuda" else torch.device("cpu")
+        return collectives.collective_device(self.device)
 
     # --- state ---------------------------------------------------------------------------------------------
     def _save(self) -> None:
@@ -197,6 +199,7 @@ class StudentTrainer:
         )
         pairs = skipped = steps = below = 0
         self.trained_pair_ids = []
+        self.reduce_seconds = 0.0
         reg_total = spd_total = 0.0
         for batch in self._batches(loader):
             trained = [p for p in batch if p.source is not None]
@@ -227,7 +230,7 @@ class StudentTrainer:
         n = max(steps, 1)
         return StudentEpochLog(
             epoch, pairs, skipped, steps, reg_total / n, spd_total / n if use_spd else float("nan"),
-            time.perf_counter() - start, below,
+            time.perf_counter() - start, below, self.reduce_seconds,
         )  # fmt: skip
 
     def _batches(self, loader: DataLoader[LabeledScanPair]) -> Iterator[list[LabeledScanPair]]:
@@ -238,7 +241,10 @@ class StudentTrainer:
         batches = iter(loader)
         while True:
             batch = next(batches, None)
-            if not collectives.any_active(batch is not None, self._collective_device):
+            start = time.perf_counter()
+            active = collectives.any_active(batch is not None, self._collective_device)
+            self.reduce_seconds += time.perf_counter() - start
+            if not active:
                 return
             yield batch or []
 
@@ -338,7 +344,9 @@ class StudentTrainer:
             (reg_sum + cfg.spd.weight * spd_sum).backward()
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
         sums = [n, reg_sum.item(), spd_sum.item()]
+        start = time.perf_counter()
         total, reg_all, spd_all = collectives.reduce_step(params, sums, self._collective_device)
+        self.reduce_seconds += time.perf_counter() - start
         if total:
             for p in params:
                 if p.grad is not None:

@@ -42,6 +42,49 @@ def make_spec(archive_root: Path, store: Path, **overrides: Any) -> JobSpec:
     return JobSpec(**fields)
 
 
+@pytest.fixture(scope="session")
+def loop_archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A KITTI-layout archive with a train (00, 45 frames) and a validation sequence (06, 40 frames)."""
+    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
+
+    out = tmp_path_factory.mktemp("loop")
+    sequences = (SynthSequence(name="00", split="train", frames=45), SynthSequence(name="06", split="val", frames=40))
+    synthesize(out, SynthConfig(seed=5, layouts=("kitti",), kitti_lidar="hdl32e", sequences=sequences))
+    return out / "kitti"
+
+
+def base_spec(archive: Path, store: Path) -> JobSpec:
+    """The loop's "nn" labeling job over the training pairs (the loop sets teacher, interval and epoch)."""
+    return JobSpec(
+        archive_root=str(archive),
+        pairs=PairSelection(protocol="train", split="train"),
+        teacher=TeacherSpec(version="placeholder"),
+        labeler="nn",
+        labeler_options={"max_labels": 800},
+        store=str(store),
+        shard_size=2,
+    )
+
+
+@pytest.fixture(scope="session")
+def labeled_store(ray_local: None, loop_archive: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A store with two committed epochs of the loop archive: epoch 0 at I_max 1, epoch 1 at I_max 2 (one pair
+    per shard, so each epoch has several units)."""
+    from pipeline.fcgf import save_checkpoint
+    from pipeline.labeler.runner import build_teacher
+    from pipeline.student.loop import LabelRequest
+    from workers.training import in_process_labeling
+
+    folder = tmp_path_factory.mktemp("labeled")
+    teacher = folder / "teacher.pt"
+    save_checkpoint(teacher, build_teacher(None, small=True))
+    spec = base_spec(loop_archive, folder / "store").model_copy(update={"shard_size": 1})
+    label = in_process_labeling(spec)
+    for epoch in (0, 1):
+        label(LabelRequest(epoch=epoch, i_max=epoch + 1, teacher_checkpoint=teacher, teacher_version=f"v{epoch}"))
+    return folder / "store"
+
+
 @pytest.fixture
 def spec_factory(small_kitti: Path, tmp_path: Path) -> Callable[..., JobSpec]:
     def build(**overrides: Any) -> JobSpec:

@@ -33,8 +33,9 @@ def run_ranks(archive: Path, run: Path, units: list[tuple[str, int]], world: int
     init = f"tcp://127.0.0.1:{free_port()}"
     harness = str(Path(__file__).with_name("rank_harness.py"))
     procs = [
-        subprocess.Popen([sys.executable, harness, str(archive), str(run), json.dumps(units), init, str(r),
-                          str(world), str(steps)])  # fmt: skip
+        subprocess.Popen(
+            [sys.executable, harness, str(archive), str(run), json.dumps(units), init, str(r), str(world), str(steps)]
+        )
         for r in range(world)
     ]
     assert [p.wait(timeout=600) for p in procs] == [0] * world

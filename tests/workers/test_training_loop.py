@@ -12,33 +12,11 @@ from pipeline.archives import open_archive
 from pipeline.fcgf import FCGFConfig, load_checkpoint
 from pipeline.student.loop import LoopConfig, UnsupervisedLoop
 from pipeline.student.trainer import StudentConfig, StudentTrainer
-from schemas.jobs import JobSpec, PairSelection, TeacherSpec
+from tests.workers.conftest import base_spec
 from workers.store import open_store
 from workers.training import epoch_labels, in_process_labeling
 
 TINY = FCGFConfig(encoder_channels=(8, 16, 16, 16), decoder_channels=(16, 16, 16, 16), conv1_kernel_size=3)
-
-
-@pytest.fixture(scope="module")
-def loop_archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
-
-    out = tmp_path_factory.mktemp("loop")
-    sequences = (SynthSequence(name="00", split="train", frames=45), SynthSequence(name="06", split="val", frames=40))
-    synthesize(out, SynthConfig(seed=5, layouts=("kitti",), kitti_lidar="hdl32e", sequences=sequences))
-    return out / "kitti"
-
-
-def base_spec(archive: Path, store: Path) -> JobSpec:
-    return JobSpec(
-        archive_root=str(archive),
-        pairs=PairSelection(protocol="train", split="train"),
-        teacher=TeacherSpec(version="placeholder"),
-        labeler="nn",
-        labeler_options={"max_labels": 800},
-        store=str(store),
-        shard_size=2,
-    )
 
 
 def test_two_epochs_label_train_and_update_the_teacher(ray_local: None, loop_archive: Path, tmp_path: Path) -> None:
