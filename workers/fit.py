@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -184,20 +184,11 @@ class StoreFit:
             teacher_version=self.store.epoch(store_epoch).manifest.teacher_version,
             i_max=i_max,
             teacher_update="copy" if first_stage else "ema",
-            spd=got.spd,
             pairs=labels.pairs,
             pairs_ok=labels.pairs_ok,
             failed=labels.pairs - labels.pairs_ok,
-            below_confidence=got.below_confidence,
-            trained=got.trained,
-            loss_reg=got.loss_reg,
-            loss_spd=got.loss_spd,
-            val_rho1=got.val_rho1,
-            val_rho5=got.val_rho5,
-            teacher_step=got.teacher_step,
-            teacher_distance=got.teacher_distance,
-            train_seconds=got.train_seconds,
             wall_seconds=time.perf_counter() - start,
+            **asdict(got),
         )
         self.records.append(record)
         write_records(self.out, FIT_STATE, self.records)

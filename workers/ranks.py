@@ -17,7 +17,7 @@ import traceback
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
-from typing import Any
+from typing import Any, NoReturn
 
 import torch
 
@@ -160,17 +160,25 @@ class LocalRanks(_Ranks):
                 if handle in sentinels:
                     rank = sentinels[handle]
                     if rank not in answers and not self.conns[rank].poll():
-                        self.close()
-                        raise RankFailure(f"student rank {rank} exited with {self.processes[rank].exitcode}")
+                        self._died(rank)
                     continue
                 assert isinstance(handle, Connection)
                 rank = self.conns.index(handle)
-                status, value = handle.recv()
+                try:
+                    status, value = handle.recv()
+                except (EOFError, OSError):  # the rank's end closed: it died
+                    self._died(rank)
                 if status != "ok":
                     self.close()
                     raise RankFailure(f"student rank {rank} failed:\n{value}")
                 answers[rank] = value
         return [answers[r] for r in range(self.world_size)]
+
+    def _died(self, rank: int) -> NoReturn:
+        self.processes[rank].join(timeout=10)
+        code = self.processes[rank].exitcode
+        self.close()
+        raise RankFailure(f"student rank {rank} exited with {code}; the other ranks were ended")
 
     def close(self) -> None:
         for conn, process in zip(self.conns, self.processes, strict=True):

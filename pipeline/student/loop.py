@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -92,6 +92,7 @@ class EpochRecord:
     wall_seconds: float = float("nan")  # the epoch's wall time: waiting for its labels, training, validation
     teacher_step: float = float("nan")  # how far the teacher's update moved it (L2 over its parameters)
     teacher_distance: float = float("nan")  # the updated teacher's L2 distance from the student
+    trained: int = 0  # pairs trained on, over the passes run in this process
 
 
 class UnsupervisedLoop:
@@ -168,22 +169,14 @@ class UnsupervisedLoop:
             i_max=i_max,
             teacher_version=self.label_request(epoch).teacher_version,
             teacher_update="copy" if first_stage else "ema",
-            spd=got.spd,
             pairs=labels.pairs,
             pairs_ok=labels.pairs_ok,
             tir=labels.mean_gt_inlier_ratio,
             ar_before=labels.mean_ar_before,
             ar_after=labels.mean_ar_after,
-            loss_reg=got.loss_reg,
-            loss_spd=got.loss_spd,
-            val_rho1=got.val_rho1,
-            val_rho5=got.val_rho5,
             label_seconds=labels.seconds,
-            train_seconds=got.train_seconds,
-            below_confidence=got.below_confidence,
             wall_seconds=time.perf_counter() - start,
-            teacher_step=got.teacher_step,
-            teacher_distance=got.teacher_distance,
+            **asdict(got),
         )
         self.records.append(record)
         write_records(self.out, LOOP_STATE, self.records)

@@ -49,9 +49,11 @@ def test_fit_trains_every_committed_epoch_with_best_and_the_ema_teacher(
     for r in done:
         manifest = store.epoch(int(r["store_epoch"])).manifest  # type: ignore[call-overload]
         assert (r["pairs"], r["failed"]) == (manifest.rows, manifest.rows - manifest.n_ok)
-        rows = store.epoch(int(r["store_epoch"])).read(columns=["status", "confidence"]).to_pylist()  # type: ignore[call-overload]
-        below = sum(1 for row in rows if row["status"] == "ok" and (row["confidence"] or 0.0) < 0.5)
-        assert r["below_confidence"] == below and r["trained"] == manifest.n_ok - below
+        columns = ["status", "source_index", "confidence"]
+        rows = store.epoch(int(r["store_epoch"])).read(columns=columns).to_pylist()  # type: ignore[call-overload]
+        labeled = [row for row in rows if row["status"] == "ok" and row["source_index"]]
+        below = sum(1 for row in labeled if (row["confidence"] or 0.0) < 0.5)
+        assert r["below_confidence"] == below and r["trained"] == len(labeled) - below
     # the EMA: teacher 2 = 0.2 * teacher 1 + 0.8 * student 1, so it stays 0.2 x as far from the student
     teacher1, _ = load_checkpoint(out / "teachers" / "teacher-e001.pt")
     teacher2, _ = load_checkpoint(out / "teachers" / "teacher-e002.pt")

@@ -84,3 +84,30 @@ def _compare_with_one_process(
     moved = max(float((both[n] - initial[n]).abs().max()) for n in weights)
     off = max(float((only_rank0[n] - both[n]).abs().max()) for n in weights)
     assert moved > 1e-2 and off > 1e-2  # the steps moved the weights, and rank 1's pairs are in them
+
+
+@pytest.mark.slow
+def test_ray_actor_ranks_train_as_local_process_ranks(
+    ray_local: None, labeled_store: Path, loop_archive: Path, tmp_path: Path
+) -> None:
+    """The same 2-rank epoch on Ray actors and on spawned processes: the same weights, every ok pair trained."""
+    from tests.workers.conftest import base_spec
+    from tests.workers.rank_harness import TINY
+    from workers.ranks import LocalRanks, RankSetup, RayRanks
+    from workers.store import open_store
+
+    config = CONFIG.model_copy(update={"fcgf": TINY})
+    rows = open_store(str(labeled_store)).epoch(1).read(columns=["status", "source_index"]).to_pylist()
+    with_labels = sum(1 for r in rows if r["status"] == "ok" and r["source_index"])
+    weights = []
+    for name, launch in (("ray", RayRanks), ("local", LocalRanks)):
+        setup = RankSetup(base_spec(loop_archive, labeled_store), str(tmp_path / name), config)
+        ranks = launch(setup, 2)
+        try:
+            log = ranks.train_epoch(0, str(labeled_store), 1, use_spd=False)
+        finally:
+            ranks.close()
+        assert ranks.epoch_done == 0 and log.pairs == with_labels
+        weights.append(ranks.student.state_dict())
+    for name, value in weights[0].items():
+        torch.testing.assert_close(weights[1][name], value, rtol=0, atol=1e-6)
