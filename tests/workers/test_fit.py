@@ -41,10 +41,12 @@ def test_fit_trains_every_committed_epoch_with_best_and_the_ema_teacher(
     labeled_store: Path, one_torch_thread: None, tmp_path: Path
 ) -> None:
     out = tmp_path / "fit"
-    code, output = fit("--store", labeled_store, "--out", out, *TINY, "--min-confidence", "0.5")
+    store = open_store(str(labeled_store))
+    confidences = sorted(float(c) for c in store.epoch(1).read(columns=["confidence"])["confidence"].to_pylist())
+    threshold = (confidences[len(confidences) // 2 - 1] + confidences[len(confidences) // 2]) / 2  # some on each side
+    code, output = fit("--store", labeled_store, "--out", out, *TINY, "--min-confidence", threshold)
     assert code == 0, output
     done = records(out)
-    store = open_store(str(labeled_store))
     assert [r["store_epoch"] for r in done] == [0, 1] and [r["teacher_update"] for r in done] == ["copy", "ema"]
     for r in done:
         manifest = store.epoch(int(r["store_epoch"])).manifest  # type: ignore[call-overload]
@@ -52,12 +54,14 @@ def test_fit_trains_every_committed_epoch_with_best_and_the_ema_teacher(
         columns = ["status", "source_index", "confidence"]
         rows = store.epoch(int(r["store_epoch"])).read(columns=columns).to_pylist()  # type: ignore[call-overload]
         labeled = [row for row in rows if row["status"] == "ok" and row["source_index"]]
-        below = sum(1 for row in labeled if (row["confidence"] or 0.0) < 0.5)
+        below = sum(1 for row in labeled if (row["confidence"] or 0.0) < threshold)
         assert r["below_confidence"] == below and r["trained"] == len(labeled) - below
+    assert done[1]["below_confidence"] > 0 and done[1]["trained"] > 0
     # the EMA: teacher 2 = 0.2 * teacher 1 + 0.8 * student 1, so it stays 0.2 x as far from the student
     teacher1, _ = load_checkpoint(out / "teachers" / "teacher-e001.pt")
     teacher2, _ = load_checkpoint(out / "teachers" / "teacher-e002.pt")
     student1, extra = load_checkpoint(out / "checkpoints" / "student-e001.pt")
+    assert parameter_distance(teacher1, student1) > 1e-3  # epoch 1 trained the student away from teacher 1
     assert done[1]["teacher_distance"] == pytest.approx(0.2 * parameter_distance(teacher1, student1), rel=1e-4)
     assert done[1]["teacher_distance"] == pytest.approx(parameter_distance(teacher2, student1), rel=1e-4)
     assert json.loads(extra["run_config"])["ema_decay"] == 0.2 and (out / "checkpoints" / "best.pt").exists()

@@ -55,7 +55,7 @@ def test_without_validation_pairs_the_last_epoch_is_the_best_checkpoint(
     loop = UnsupervisedLoop(
         archive, tmp_path / "run", config, in_process_labeling(base_spec(loop_archive, store)), None
     )
-    loop.val_pairs = []  # as for an archive without a validation split
+    loop.side.val_pairs = []  # as for an archive without a validation split
     [record] = loop.run()
     assert record.val_rho5 != record.val_rho5  # NaN: nothing to validate on
     best = tmp_path / "run" / "checkpoints" / "best.pt"
@@ -171,3 +171,28 @@ def test_a_killed_trainer_resumes_its_epoch_without_repeating_or_skipping(
     ok_ids = [r["pair_id"] for r in open_store(str(store)).epoch(0).read().to_pylist() if r["status"] == "ok"]
     assert not set(before) & set(resumed.trained_pair_ids)
     assert sorted(before + resumed.trained_pair_ids) == sorted(ok_ids)
+
+
+@pytest.mark.slow
+def test_the_loop_trains_its_student_on_two_rank_processes(ray_local: None, loop_archive: Path, tmp_path: Path) -> None:
+    """The loop with data-parallel ranks: each epoch labeled on Ray, trained on 2 spawned ranks, then validated."""
+    import torch
+
+    from workers.ranks import LocalRanks, RankSetup
+
+    spec = base_spec(loop_archive, tmp_path / "store")
+    config = LoopConfig(epochs=2, i_end=2, student=StudentConfig(fcgf=TINY), val_pairs_per_bin=1, run_name="r")
+    ranks = LocalRanks(RankSetup(spec, str(tmp_path / "run"), config.student), 2)
+    try:
+        loop = UnsupervisedLoop(
+            open_archive("kitti", loop_archive), tmp_path / "run", config, in_process_labeling(spec), None,
+            ranks=ranks,
+        )  # fmt: skip
+        records = loop.run()
+    finally:
+        ranks.close()
+    assert [r.teacher_update for r in records] == ["copy", "ema"] and loop.trainer is None
+    assert all(0 < r.trained <= r.pairs_ok for r in records) and loop.epoch_done == 1
+    last, _ = load_checkpoint(tmp_path / "run" / "checkpoints" / "student-e001.pt")
+    for name, value in last.state_dict().items():
+        assert torch.equal(value, ranks.student.state_dict()[name]), name
