@@ -127,7 +127,7 @@ def demo(
     from pipeline.synth.archive import KITTI_DIR, SynthConfig, SynthSequence
     from schemas.jobs import JobSpec, PairSelection, SegmenterSpec, TeacherSpec
     from service.cli_synth import synthesize_archive
-    from service.cli_train import EvalProtocol, evaluate_run, run_training
+    from service.cli_train import EvalProtocol, TrainingRun, evaluate_run, run_training
 
     stage = Stages(5)
     out = out.resolve()
@@ -179,7 +179,7 @@ def demo(
     with background_service(out, out, run, token) as url:
         typer.echo(f"labeling service at {url} (dashboard: {url}/ui, docs: {url}/docs; log: {out / 'service.log'})")
         stage(f"{epochs} epochs of the loop: label over HTTP, train the student, update the teacher")
-        records = run_training(spec, run, config, "cpu", url, token, None, "local", elapsed=stage.elapsed)
+        records = run_training(TrainingRun(spec, run, config, url=url, token=token), elapsed=stage.elapsed)
     stage("the test-split evaluation (student, random init, FPFH) and the plots")
     baselines = {"random init": str(run / "teachers" / "teacher-e000.pt"), "FPFH": "fpfh"}
     # the demo's test sequence is too short for EYOC's sampler (a few pairs per bin): the dense one, said in the table

@@ -9,7 +9,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from pipeline.student.loop import EpochLabels, LabelRequest
+from pipeline.student.loop import LabelRequest
+from pipeline.student.side import EpochLabels
 from schemas.jobs import JobProgress, JobSpec, PairSelection, TeacherSpec
 from workers.store import open_store
 
@@ -59,6 +60,8 @@ def epoch_labels(store_uri: str, epoch: int, seconds: float) -> EpochLabels:
         mean_ar_before=value(row[3]),
         mean_ar_after=value(row[4]),
         seconds=seconds,
+        store=store.uri,
+        store_epoch=epoch,
     )
 
 

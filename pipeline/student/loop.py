@@ -6,7 +6,8 @@ the teacher is updated (copied from the student while I_max = 1, the first progr
 student afterwards), and the student is validated on the validation split. Checkpoint selection uses the
 validation split only, never training or test poses. ``loop.json`` records finished epochs: a crashed run
 resumes from the last finished one (the labeling job resumes from its commit records, the student from its
-mid-epoch state).
+mid-epoch state). The student trains in this process, or on data-parallel ``ranks`` (``workers.ranks``) that
+read the store epoch themselves.
 
 With ``overlap`` the labeling job of epoch e + 1 runs while the student trains epoch e, labeled by the teacher
 of epoch e (the teacher lags one epoch: epochs 0 and 1 are both labeled by the random init).
@@ -14,39 +15,35 @@ of epoch e (the teacher lags one epoch: epochs 0 and 1 are both labeled by the r
 
 from __future__ import annotations
 
-import csv
-import json
-import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.archives.base import Archive
-from pipeline.atomic import atomic_path
-from pipeline.fcgf import ResUNetBN2C, load_checkpoint, save_checkpoint
-from pipeline.pairs import i_max_schedule, limit_per_bin, pairs_of_archive
+from pipeline.fcgf import ResUNetBN2C, save_checkpoint
+from pipeline.pairs import i_max_schedule
 from pipeline.scan_cache import ScanCache
 from pipeline.segmentation.base import Segmenter
-from pipeline.student.dataset import Unit
-from pipeline.student.ema import copy_into, ema_update
+from pipeline.student.run_folder import log_tensorboard, read_records, select_best, write_records
+from pipeline.student.side import EpochLabels, Ranks, StudentSide
 from pipeline.student.trainer import StudentConfig, StudentTrainer
 from pipeline.supervised import validation_recall
 
 LOOP_STATE = "loop.json"
-EPOCHS_CSV = "epochs.csv"
 
 
 class LoopConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     epochs: int = Field(4, ge=1)
     i_end: int = Field(11, ge=1, description="I_max at the last epoch (EYOC: 30 on KITTI)")
-    ema_decay: float = Field(0.99, ge=0, le=1, description="teacher <- d * teacher + (1 - d) * student")
+    ema_decay: float = Field(
+        0.2, ge=0, le=1, description="teacher <- d * teacher + (1 - d) * student once per epoch (EYOC's scripts: 0.2)"
+    )
     student: StudentConfig = StudentConfig()
     val_pairs_per_bin: int = Field(4, ge=1, description="validation pairs per distance bin (feature-match recall)")
     run_name: str = Field("caesar", pattern=r"^[A-Za-z0-9._-]+$", description="prefix of the teacher versions")
@@ -74,20 +71,6 @@ class LabelRequest:
 
 
 @dataclass(frozen=True)
-class EpochLabels:
-    """A committed store epoch as the loop consumes it, with its quality aggregates (NaN when unknown)."""
-
-    units: Sequence[Unit]
-    read_unit: Callable[..., Any]
-    pairs: int
-    pairs_ok: int
-    mean_gt_inlier_ratio: float  # tIR: the labels' inlier ratio under ground truth (monitoring only)
-    mean_ar_before: float
-    mean_ar_after: float
-    seconds: float
-
-
-@dataclass(frozen=True)
 class EpochRecord:
     epoch: int
     i_max: int
@@ -107,11 +90,9 @@ class EpochRecord:
     train_seconds: float
     below_confidence: int = 0  # pairs the trainer skipped for a label confidence below min_confidence
     wall_seconds: float = float("nan")  # the epoch's wall time: waiting for its labels, training, validation
-
-
-def _mean(values: list[float]) -> float:
-    """The passes' mean; NaN when no pass ran in this process (all finished before an interruption)."""
-    return sum(values) / len(values) if values else float("nan")
+    teacher_step: float = float("nan")  # how far the teacher's update moved it (L2 over its parameters)
+    teacher_distance: float = float("nan")  # the updated teacher's L2 distance from the student
+    trained: int = 0  # pairs trained on, over the passes run in this process
 
 
 class UnsupervisedLoop:
@@ -126,17 +107,16 @@ class UnsupervisedLoop:
         segmenter: Segmenter | None,
         device: str = "cpu",
         cache: ScanCache | None = None,
+        ranks: Ranks | None = None,
     ) -> None:
+        """``ranks``: train on data-parallel ranks instead of in this process."""
         self.archive, self.out, self.config = archive, Path(out_dir), config
         self.label_epoch, self.segmenter, self.device = label_epoch, segmenter, device
         self.cache = cache  # the scan cache the labeling jobs fill; SPD reads F_sem from it
-        for sub in ("teachers", "checkpoints"):
-            (self.out / sub).mkdir(parents=True, exist_ok=True)
-        semantic_dim = getattr(segmenter, "embedding_dim", None)
-        self.trainer = StudentTrainer(archive, self.out, config.student, semantic_dim, device)
-        # checkpoint selection, not the protocol: the dense sampler's pairs, many even on a short validation split
-        val = pairs_of_archive(archive, archive.sequences("val"), "eval", seed=config.student.seed, sampler="dense")
-        self.val_pairs = limit_per_bin(val, config.val_pairs_per_bin)
+        self.side = StudentSide(
+            archive, self.out, config.student, segmenter, device, cache, ranks, config.passes, config.ema_decay,
+            config.val_pairs_per_bin,
+        )  # fmt: skip
         self.records: list[EpochRecord] = self._load_records()
 
     @property
@@ -147,7 +127,7 @@ class UnsupervisedLoop:
         return i_max_schedule(epoch, self.config.epochs, self.config.i_end)
 
     def teacher_path(self, epoch: int) -> Path:
-        return self.out / "teachers" / f"teacher-e{epoch:03d}.pt"
+        return self.side.teacher_path(epoch)
 
     def teacher_version(self, epoch: int) -> str:
         return f"{self.config.run_name}-e{epoch:03d}"
@@ -183,85 +163,45 @@ class UnsupervisedLoop:
         i_max = self.i_max(epoch)
         first_stage = i_max == 1
         use_spd = not first_stage  # the first stage trains without SPD (the paper)
-        logs = []
-        for student_epoch in range(epoch * self.config.passes, (epoch + 1) * self.config.passes):
-            if student_epoch <= self.trainer.epoch_done:
-                continue  # a pass finished before an interruption
-            log = self.trainer.train_epoch(
-                student_epoch, labels.units, labels.read_unit, self.segmenter, use_spd, cache=self.cache
-            )
-            assert log is not None  # no early stop was requested
-            logs.append(log)
-        teacher, _ = load_checkpoint(self.teacher_path(epoch), self.device)
-        if first_stage:
-            copy_into(teacher, self.trainer.student)
-        else:
-            ema_update(teacher, self.trainer.student, self.config.ema_decay)
-        save_checkpoint(self.teacher_path(epoch + 1), teacher, {"epoch": epoch})
-        rho1, rho5 = self.validate(self.trainer.student)
-        save_checkpoint(self.out / "checkpoints" / f"student-e{epoch:03d}.pt", self.trainer.student, {"epoch": epoch})
+        got = self.side.epoch(epoch, labels, use_spd, first_stage, self.config.model_dump_json())
         record = EpochRecord(
             epoch=epoch,
             i_max=i_max,
             teacher_version=self.label_request(epoch).teacher_version,
             teacher_update="copy" if first_stage else "ema",
-            spd=use_spd and any(g.loss_spd == g.loss_spd for g in logs),
             pairs=labels.pairs,
             pairs_ok=labels.pairs_ok,
             tir=labels.mean_gt_inlier_ratio,
             ar_before=labels.mean_ar_before,
             ar_after=labels.mean_ar_after,
-            loss_reg=_mean([g.loss_reg for g in logs]),
-            loss_spd=_mean([g.loss_spd for g in logs]),
-            val_rho1=rho1,
-            val_rho5=rho5,
             label_seconds=labels.seconds,
-            train_seconds=sum(g.seconds for g in logs),
-            below_confidence=max((g.below_confidence for g in logs), default=0),
             wall_seconds=time.perf_counter() - start,
+            **asdict(got),
         )
         self.records.append(record)
-        self._write_records()
-        self._log_tensorboard(record)
-        self._select_best()
+        write_records(self.out, LOOP_STATE, self.records)
+        log_tensorboard(self.out, record)
+        select_best(self.out / "checkpoints", self.records)
         return record
+
+    @property
+    def student(self) -> ResUNetBN2C:
+        return self.side.student
+
+    @property
+    def epoch_done(self) -> int:
+        return self.side.epoch_done
+
+    @property
+    def trainer(self) -> StudentTrainer | None:
+        return self.side.trainer
 
     def validate(self, model: ResUNetBN2C) -> tuple[float, float]:
         """Mean top-1 / top-5 feature-match recall on the validation pairs (their poses are the only GT used)."""
-        return validation_recall(model, self.archive, self.val_pairs, self.device)
+        return validation_recall(model, self.archive, self.side.val_pairs, self.device)
 
     def best_checkpoint(self) -> Path:
         return self.out / "checkpoints" / "best.pt"
 
-    def _select_best(self) -> None:
-        """best.pt = the student epoch with the highest validation rho_5 (ties: the later epoch); the last epoch
-        when no epoch has a validation score (an archive without validation pairs)."""
-        scored = [r for r in self.records if not math.isnan(r.val_rho5)]
-        best = max(scored, key=lambda r: (r.val_rho5, r.epoch)) if scored else self.records[-1]
-        source = self.out / "checkpoints" / f"student-e{best.epoch:03d}.pt"
-        with atomic_path(self.best_checkpoint()) as tmp:
-            tmp.write_bytes(source.read_bytes())
-
-    def _write_records(self) -> None:
-        rows = [asdict(r) for r in self.records]
-        with atomic_path(self.out / EPOCHS_CSV) as tmp, tmp.open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        with atomic_path(self.out / LOOP_STATE) as tmp:
-            tmp.write_text(json.dumps({"records": rows, "written_at": time.time()}, indent=1))
-
-    def _log_tensorboard(self, record: EpochRecord) -> None:
-        from tensorboardX import SummaryWriter
-
-        with SummaryWriter(str(self.out / "tensorboard")) as writer:
-            for name, value in asdict(record).items():
-                numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
-                if numeric and name != "epoch" and math.isfinite(value):
-                    writer.add_scalar(name, value, record.epoch)
-
     def _load_records(self) -> list[EpochRecord]:
-        path = self.out / LOOP_STATE
-        if not path.exists():
-            return []
-        return [EpochRecord(**row) for row in json.loads(path.read_text())["records"]]
+        return [EpochRecord(**row) for row in read_records(self.out, LOOP_STATE)]

@@ -12,33 +12,11 @@ from pipeline.archives import open_archive
 from pipeline.fcgf import FCGFConfig, load_checkpoint
 from pipeline.student.loop import LoopConfig, UnsupervisedLoop
 from pipeline.student.trainer import StudentConfig, StudentTrainer
-from schemas.jobs import JobSpec, PairSelection, TeacherSpec
+from tests.workers.conftest import base_spec
 from workers.store import open_store
 from workers.training import epoch_labels, in_process_labeling
 
 TINY = FCGFConfig(encoder_channels=(8, 16, 16, 16), decoder_channels=(16, 16, 16, 16), conv1_kernel_size=3)
-
-
-@pytest.fixture(scope="module")
-def loop_archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
-
-    out = tmp_path_factory.mktemp("loop")
-    sequences = (SynthSequence(name="00", split="train", frames=45), SynthSequence(name="06", split="val", frames=40))
-    synthesize(out, SynthConfig(seed=5, layouts=("kitti",), kitti_lidar="hdl32e", sequences=sequences))
-    return out / "kitti"
-
-
-def base_spec(archive: Path, store: Path) -> JobSpec:
-    return JobSpec(
-        archive_root=str(archive),
-        pairs=PairSelection(protocol="train", split="train"),
-        teacher=TeacherSpec(version="placeholder"),
-        labeler="nn",
-        labeler_options={"max_labels": 800},
-        store=str(store),
-        shard_size=2,
-    )
 
 
 def test_two_epochs_label_train_and_update_the_teacher(ray_local: None, loop_archive: Path, tmp_path: Path) -> None:
@@ -77,7 +55,7 @@ def test_without_validation_pairs_the_last_epoch_is_the_best_checkpoint(
     loop = UnsupervisedLoop(
         archive, tmp_path / "run", config, in_process_labeling(base_spec(loop_archive, store)), None
     )
-    loop.val_pairs = []  # as for an archive without a validation split
+    loop.side.val_pairs = []  # as for an archive without a validation split
     [record] = loop.run()
     assert record.val_rho5 != record.val_rho5  # NaN: nothing to validate on
     best = tmp_path / "run" / "checkpoints" / "best.pt"
@@ -105,7 +83,7 @@ def test_the_overlapped_loop_labels_each_epoch_with_the_previous_teacher(
     assert all(r.pairs_ok > 0 and r.wall_seconds > 0 for r in records)
     for epoch in range(4):
         load_checkpoint(tmp_path / "run" / "teachers" / f"teacher-e{epoch:03d}.pt")
-    assert loop.trainer.epoch_done == 5
+    assert loop.epoch_done == 5
 
 
 def test_an_interrupted_epoch_resumes_without_repeating_or_skipping(
@@ -193,3 +171,28 @@ def test_a_killed_trainer_resumes_its_epoch_without_repeating_or_skipping(
     ok_ids = [r["pair_id"] for r in open_store(str(store)).epoch(0).read().to_pylist() if r["status"] == "ok"]
     assert not set(before) & set(resumed.trained_pair_ids)
     assert sorted(before + resumed.trained_pair_ids) == sorted(ok_ids)
+
+
+@pytest.mark.slow
+def test_the_loop_trains_its_student_on_two_rank_processes(ray_local: None, loop_archive: Path, tmp_path: Path) -> None:
+    """The loop with data-parallel ranks: each epoch labeled on Ray, trained on 2 spawned ranks, then validated."""
+    import torch
+
+    from workers.ranks import LocalRanks, RankSetup
+
+    spec = base_spec(loop_archive, tmp_path / "store")
+    config = LoopConfig(epochs=2, i_end=2, student=StudentConfig(fcgf=TINY), val_pairs_per_bin=1, run_name="r")
+    ranks = LocalRanks(RankSetup(spec, str(tmp_path / "run"), config.student), 2)
+    try:
+        loop = UnsupervisedLoop(
+            open_archive("kitti", loop_archive), tmp_path / "run", config, in_process_labeling(spec), None,
+            ranks=ranks,
+        )  # fmt: skip
+        records = loop.run()
+    finally:
+        ranks.close()
+    assert [r.teacher_update for r in records] == ["copy", "ema"] and loop.trainer is None
+    assert all(0 < r.trained <= r.pairs_ok for r in records) and loop.epoch_done == 1
+    last, _ = load_checkpoint(tmp_path / "run" / "checkpoints" / "student-e001.pt")
+    for name, value in last.state_dict().items():
+        assert torch.equal(value, ranks.student.state_dict()[name]), name
