@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from results import ResultFile, add_json_argument  # benchmarks/ is on sys.path when a script runs from there
 
 RUNS_ARCHIVE = Path("runs/synth/kitti")
 BASELINES = {"EYOC-style": ("eyoc", {}), "feature NN": ("nn", {})}
@@ -215,6 +216,26 @@ def row_line(name: str, r: dict[str, Any], pick: tuple[float, float] | None) -> 
             f"{r['seconds_per_pair']:8.2f}{cells}{r['peak_rss_mb']:9.0f}")  # fmt: skip
 
 
+def row_record(name: str, r: dict[str, Any], pick: tuple[float, float] | None) -> dict[str, Any]:
+    """The table line of ``row_line`` as a result-file row (rounded as printed; no pick shares: None)."""
+    return {
+        "row": name,
+        "tIR %": round(100 * r["tir"], 1),
+        "labels": round(r["labels_per_pair"]),
+        "fail": r["failed"],
+        "RRE deg": round(r["rre_deg"], 2),
+        "RTE m": round(r["rte_m"], 2),
+        "AR before": round(r["ar_before"], 2),
+        "AR after": round(r["ar_after"], 2),
+        "EM it": round(r["satr_iterations"], 1),
+        "pick %": round(100 * pick[0], 1) if pick else None,
+        "NN %": round(100 * pick[1], 1) if pick else None,
+        "s/pair": round(r["seconds_per_pair"], 2),
+        **{f"{stage} s": round(r["stages"].get(stage, 0.0), 2) for stage in STAGES},
+        "peak MB": round(r["peak_rss_mb"]),
+    }
+
+
 def in_fresh_process(function: Any, task: dict[str, Any]) -> Any:
     with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
         return pool.submit(function, task).result()
@@ -235,7 +256,9 @@ def main() -> None:
     parser.add_argument(
         "--repeats", type=int, default=1, help="rounds of all rows (times: medians over the rounds; ratios per round)"
     )
+    add_json_argument(parser, "bench_labeler")
     args = parser.parse_args()
+    result = ResultFile.start("bench_labeler", vars(args))
     if args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
     from pipeline.labeler.base import labeler_config
@@ -276,12 +299,14 @@ def main() -> None:
                 task = common | {"batch": args.batch, "labeler": labeler, "options": options, "cache": cache}
                 runs[name].append(in_fresh_process(label_row, task))
                 print(row_line(name, runs[name][-1], picks.get(name)), flush=True)
-        lines = [row_line(name, median_row(runs[name]), picks.get(name)) for name in table]
+        medians = {name: median_row(runs[name]) for name in table}
+        lines = [row_line(name, medians[name], picks.get(name)) for name in table]
     rounds = f", medians of {args.repeats} rounds" if args.repeats > 1 else ""
     print(f"\n{title}{rounds}\n{HEADER}\n" + "\n".join(lines))
     print("F_sem and the saliency come from a warm scan cache except in the cold-cache row; RRE / RTE: medians;")
     print(f"pick % / NN %: source voxels whose DCRM pick / feature NN on the teacher's features is within "
           f"{PICK_RADIUS_M} m of the truth")  # fmt: skip
+    cost = []
     for row in ("CAESAR", "CAESAR (cold cache)", "CAESAR (full-batch SATR)"):
         if row in runs and "EYOC-style" in runs:
             ratios = [
@@ -290,6 +315,9 @@ def main() -> None:
             ]
             each = f" (rounds: {', '.join(f'{r:.2f}' for r in ratios)})" if len(ratios) > 1 else ""
             print(f"{row} / EYOC-style time per pair: {np.median(ratios):.2f}x{each}")
+            cost.append({"row": row, "time per pair / EYOC-style": round(float(np.median(ratios)), 2)})
+    records = [row_record(name, medians[name], picks.get(name)) for name in table]
+    result.write({"rows": records, "cost_vs_eyoc": cost, "pairs": num_pairs, "title": title}, args.json)
 
 
 def median_row(runs: list[dict[str, Any]]) -> dict[str, Any]:

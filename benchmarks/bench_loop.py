@@ -1,5 +1,5 @@
 """The unsupervised loop's rows side by side: test mRR / RR per bin with bootstrap 95 % intervals over pairs, label
-tIR and AR per epoch, and each row's wall time (issue 14's loop benchmark).
+tIR and AR per epoch, and each row's wall time.
 
 Every row runs ``caesar train``'s loop (labeling in-process on a local Ray, the student, the EMA teacher) on the
 same archive, segmenter, epochs, pairs and seed, in a fresh process, into ``OUT/<row>``; then its best student
@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from results import ResultFile, add_json_argument  # benchmarks/ is on sys.path when a script runs from there
 
 from pipeline.labeler.caesar import ABLATIONS
 from service.cli_demo import DEMO_CAESAR_OPTIONS
@@ -173,8 +174,8 @@ def baseline(name: str, features: str, args: argparse.Namespace) -> dict[str, An
     return result
 
 
-def format_table(results: dict[str, dict[str, Any]], resamples: int) -> str:
-    """The markdown table: mRR [95 % CI], Δ mRR vs the first row [CI], RR per bin, tIR / AR per epoch, times."""
+def table_rows(results: dict[str, dict[str, Any]], resamples: int) -> list[dict[str, str]]:
+    """Per row: mRR [95 % CI], Δ mRR vs the first row [CI], RR per bin [CI], tIR / AR per epoch, times (as text)."""
     from pipeline.metrics import DISTANCE_BINS, bootstrap_recall, summarize
 
     names = list(results)
@@ -186,35 +187,37 @@ def format_table(results: dict[str, dict[str, Any]], resamples: int) -> str:
     success = np.array([results[n]["success"] for n in names])
     intervals = bootstrap_recall(distances, success, resamples=resamples)
     counts = [sum(low <= d < high for d in distances) for low, high in DISTANCE_BINS]
-    bins = " | ".join(f"[{low},{high}) n={n}" for (low, high), n in zip(DISTANCE_BINS, counts, strict=True))
+    bins = [f"[{low},{high}) n={n}" for (low, high), n in zip(DISTANCE_BINS, counts, strict=True)]
     summaries = {n: summarize(distances, results[n]["success"], [0.0] * len(distances), [0.0] * len(distances))
                  for n in names}  # fmt: skip
     mrr = {n: float(s.mrr or 0.0) for n, s in summaries.items()}
-    lines = [
-        f"| row | mRR [95 % CI] | Δ mRR vs {names[0]} [CI] | {bins} | label tIR % per epoch | AR after SATR "
-        "per epoch | loop min | eval min |",
-        "|---" * (7 + len(DISTANCE_BINS)) + "|",
-    ]
+    rows = []
     for r, name in enumerate(names):
         res = results[name]
-        summary = summaries[name]
         low, high = intervals.mrr[r]
         d_low, d_high = intervals.mrr_difference[r]
-        cells = []
-        for b, ci in zip(summary.per_bin, intervals.per_bin[r], strict=True):
-            cells.append(
-                "-" if b.rr is None or ci is None else f"{100 * b.rr:.0f} [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
-            )
+        row = {"row": name, "mRR [95 % CI]": f"{100 * mrr[name]:.1f} [{100 * low:.1f}, {100 * high:.1f}]"}
+        row[f"Δ mRR vs {names[0]} [CI]"] = (
+            "-" if r == 0 else f"{100 * (mrr[name] - mrr[names[0]]):+.1f} [{100 * d_low:+.1f}, {100 * d_high:+.1f}]"
+        )
+        for label, b, ci in zip(bins, summaries[name].per_bin, intervals.per_bin[r], strict=True):
+            missing = b.rr is None or ci is None
+            row[label] = "-" if missing else f"{100 * b.rr:.0f} [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
         records = res.get("records", [])
-        tir = ", ".join(f"{100 * e['tir']:.0f}" for e in records) or "-"
-        ar = ", ".join("-" if e["ar_after"] != e["ar_after"] else f"{e['ar_after']:.2f}" for e in records) or "-"
-        loop = f"{res['loop_seconds'] / 60:.1f}" if "loop_seconds" in res else "-"
-        delta = "-" if r == 0 else f"{100 * (mrr[name] - mrr[names[0]]):+.1f} [{100 * d_low:+.1f}, {100 * d_high:+.1f}]"
-        lines.append(
-            f"| {name} | {100 * mrr[name]:.1f} [{100 * low:.1f}, {100 * high:.1f}] | {delta} | {' | '.join(cells)} "
-            f"| {tir} | {ar} | {loop} | {res['eval_seconds'] / 60:.1f} |"
-        )  # fmt: skip
-    return "\n".join(lines)
+        row["label tIR % per epoch"] = ", ".join(f"{100 * e['tir']:.0f}" for e in records) or "-"
+        row["AR after SATR per epoch"] = (
+            ", ".join("-" if e["ar_after"] != e["ar_after"] else f"{e['ar_after']:.2f}" for e in records) or "-"
+        )
+        row["loop min"] = f"{res['loop_seconds'] / 60:.1f}" if "loop_seconds" in res else "-"
+        row["eval min"] = f"{res['eval_seconds'] / 60:.1f}"
+        rows.append(row)
+    return rows
+
+
+def format_table(rows: list[dict[str, str]]) -> str:
+    """The rows as a Markdown table."""
+    lines = ["| " + " | ".join(rows[0]) + " |", "|---" * len(rows[0]) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(row.values()) + " |" for row in rows])
 
 
 def main() -> None:
@@ -235,7 +238,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the trainer")
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     parser.add_argument("--seed", type=int, default=0)
+    add_json_argument(parser, "bench_loop")
     args = parser.parse_args()
+    result = ResultFile.start("bench_loop", vars(args))
     for path, what in ((args.root, "--root"), (args.segmenter_checkpoint, "--segmenter-checkpoint")):
         if not Path(path).exists():
             parser.error(f"{what} {path} does not exist (`make demo` builds the default archive and segmenter)")
@@ -255,7 +260,8 @@ def main() -> None:
     first = results[rows[0]]
     results["FPFH"] = baseline("FPFH", "fpfh", args)
     results["random init"] = baseline("random init", first["random_init"], args)
-    table = format_table(results, args.resamples)
+    records = table_rows(results, args.resamples)
+    table = format_table(records)
     setting = (
         f"{args.epochs} epochs x {args.pairs_per_epoch} pairs, I_max 1 -> {args.i_end}, small FCGF, seed {args.seed}, "
         f"{args.passes} student passes per labeled epoch, yaw augmentation {args.max_yaw_deg:g} deg, "
@@ -265,6 +271,7 @@ def main() -> None:
     )
     print(f"\n{setting}\n{table}")
     (Path(args.out) / "bench_loop.md").write_text(f"{setting}\n\n{table}\n")
+    result.write({"rows": records, "setting": setting}, args.json)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ import pyarrow as pa
 
 # benchmarks/ is on sys.path when a script runs from there
 from bench_workers import QUERIES, _Row, archive_root, labeling_job, print_table, synthetic_store
+from results import ResultFile, add_json_argument
 
 from schemas.label_store import rows_to_table
 from schemas.labels import PairLabels
@@ -102,7 +103,9 @@ def main() -> None:
     parser.add_argument("--shard-labels", type=int, default=5000)
     parser.add_argument("--rows", type=int, default=100_000)
     parser.add_argument("--labels", type=int, default=16, help="labels per pair of the DuckDB store")
+    add_json_argument(parser, "bench_objstore")
     args = parser.parse_args()
+    result = ResultFile.start("bench_objstore", vars(args))
 
     from workers.cluster import connect, shutdown
 
@@ -149,6 +152,7 @@ def main() -> None:
 
     table.append(("load average (1 min) at end", f"{os.getloadavg()[0]:.1f}"))
     print_table(table)
+    result.write({"figures": [{"what": what, "value": value} for what, value in table[1:-1]]}, args.json)
 
 
 if __name__ == "__main__":

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from results import ResultFile, add_json_argument  # benchmarks/ is on sys.path when a script runs from there
 
 from pipeline.labeler.sc2pcr import (
     Hypotheses,
@@ -256,10 +257,14 @@ def main() -> None:
     parser.add_argument("--child", choices=["sc2", "core", "ransac"], help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--folder", help=argparse.SUPPRESS)
+    add_json_argument(parser, "bench_sc2pcr")
     args = parser.parse_args()
     if args.child:
         child(args)
         return
+    settings = {key: value for key, value in vars(args).items() if key not in ("child", "n", "folder")}
+    result = ResultFile.start("bench_sc2pcr", settings)
+    table = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         make_pair(folder, args.seed)
@@ -290,6 +295,15 @@ def main() -> None:
                     f"{ransac['time'] / sc2['time']:>10.2f}"
                 )
             print(line, flush=True)
+            row = {"N": n, "sc2 s": round(sc2["time"], 3), "sc2 cold s": round(sc2["cold"], 2),
+                   "sc2 peak MB": round(sc2["peak_mb"]), "RRE deg": round(sc2["rre"], 2), "RTE m": round(sc2["rte"], 2),
+                   "core s": round(core["time"], 3), "reference s": round(core["today"], 3),
+                   "reference / core": round(core["today"] / core["time"], 2),
+                   "max |dT|": float(f"{core['max_dT']:.1e}")}  # fmt: skip
+            if ransac is not None:
+                row |= {"RANSAC s": round(ransac["time"], 2), "RANSAC / sc2": round(ransac["time"] / sc2["time"], 1)}
+            table.append(row)
+    result.write({"sizes": table, "keypoints": list(sizes)}, args.json)
 
 
 if __name__ == "__main__":

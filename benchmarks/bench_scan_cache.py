@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from bench_sparse_conv import median_seconds  # benchmarks/ is on sys.path when a script runs from there
+from bench_sparse_conv import SHARED_DATA, median_seconds  # benchmarks/ is on sys.path when a script runs from there
+from results import ResultFile, add_json_argument
 
 from pipeline.archives.formats import content_hash
 from pipeline.geometry import transform_points
@@ -37,7 +38,7 @@ from pipeline.segmentation.unet import SegUNet, UNetConfig, save_unet_checkpoint
 from schemas.labels import PairLabels
 from schemas.scan import Scan, ScanPair
 
-REAL_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti_scan" / "000000.bin"
+REAL_SCAN = SHARED_DATA / "semantickitti_scan" / "000000.bin"
 VOXEL_M = 0.3
 K_CANDIDATES = 5
 INLIER_M = 0.6
@@ -133,7 +134,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--segmenter-checkpoint", default=None, help="built-in UNet checkpoint (default: random init)")
     parser.add_argument("--no-labels", action="store_true", help="skip labeling the pair with each cache")
+    add_json_argument(parser, "bench_scan_cache")
     args = parser.parse_args()
+    result = ResultFile.start("bench_scan_cache", vars(args))
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="bench_scan_cache_"))
     checkpoint = args.segmenter_checkpoint
@@ -154,6 +157,7 @@ def main() -> None:
           f"voxel {VOXEL_M} m; {args.threads} threads")  # fmt: skip
     print(f"\n{'scan':<22} {'points':>8} {'voxels':>7} {'float16 MB':>11} {'float32 MB':>11} "
           f"{'hit ms':>8} {'recompute ms':>13} {'ratio':>6}")  # fmt: skip
+    table = []
     for name, scan in scans.items():
         sizes = {}
         for precision, cache in caches.items():
@@ -173,12 +177,21 @@ def main() -> None:
         print(f"{name:<22} {scan.num_points:>8} {len(cues.voxel_to_point):>7} {sizes['float16'] / 1e6:>11.2f} "
               f"{sizes['float32'] / 1e6:>11.2f} {1e3 * hit:>8.1f} {1e3 * recomputed:>13.1f} "
               f"{recomputed / hit:>5.1f}x")  # fmt: skip
+        table.append({"scan": name, "points": scan.num_points, "voxels": len(cues.voxel_to_point),
+                      "float16 MB": round(sizes["float16"] / 1e6, 2), "float32 MB": round(sizes["float32"] / 1e6, 2),
+                      "hit ms": round(1e3 * hit, 1), "recompute ms": round(1e3 * recomputed, 1),
+                      "recompute / hit": round(recomputed / hit, 1)})  # fmt: skip
 
     errors = storage_errors(caches, source, target)
     print(f"\nfloat16 vs float32 over {errors['pairs']:.0f} DCRM candidate pairs (real scan -> moved copy): "
           f"cosine |err| max {errors['cos_max']:.2e} mean {errors['cos_mean']:.2e}; "
           f"s_sem |err| max {errors['sem_max']:.2e} mean {errors['sem_mean']:.2e} "
           f"(mean s_sem {errors['sem_mean_value']:.3f})")  # fmt: skip
+    error_row = {"candidate pairs": int(errors["pairs"]), "mean s_sem": round(errors["sem_mean_value"], 3)}
+    for key, label in (("cos_max", "cosine max"), ("cos_mean", "cosine mean"), ("sem_max", "s_sem max"),
+                       ("sem_mean", "s_sem mean")):  # fmt: skip
+        error_row[label] = float(f"{errors[key]:.2e}")
+    figures: dict[str, object] = {"scans": table, "float16_errors": [error_row]}
     if not args.no_labels:
         labels = {p: labels_of(c, source, target) for p, c in caches.items()}
         pairs = {p: set(zip(x.source_index.tolist(), x.target_index.tolist(), strict=True)) for p, x in labels.items()}
@@ -187,6 +200,9 @@ def main() -> None:
         print(f"CAESAR labels of the pair (random teacher): tIR {tir['float16']:.2f} % (float16 cache) vs "
               f"{tir['float32']:.2f} % (float32); {100 * same:.1f} % of the float32 labels are float16 "
               "labels too")  # fmt: skip
+        figures["labels"] = [{"tIR % float16": round(tir["float16"], 2), "tIR % float32": round(tir["float32"], 2),
+                              "shared labels %": round(100 * same, 1)}]  # fmt: skip
+    result.write(figures, args.json)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from results import ResultFile, add_json_argument  # benchmarks/ is on sys.path when a script runs from there
 
 from pipeline.fcgf import FCGFConfig, ResUNetBN2C
 from pipeline.sparse import CoordinateManager, SparseConv3d, SparseTensor, voxelize
@@ -122,7 +123,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--sizes", type=int, nargs="+", default=[20_000, 30_000, 50_000])
+    add_json_argument(parser, "bench_sparse_conv")
     args = parser.parse_args()
+    result = ResultFile.start("bench_sparse_conv", vars(args))
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model = ResUNetBN2C(FCGFConfig())
@@ -134,6 +137,7 @@ def main() -> None:
     )
     print(header)
     print("-" * len(header))
+    table = []
     for num_voxels in args.sizes:
         coords = batch_coords(num_voxels)
         layer_map = time_kernel_maps(coords, ((1, 1, 3),), args.repeats)
@@ -146,6 +150,13 @@ def main() -> None:
             f"{fcgf_maps:9.4f} {fcgf_forward:9.4f} {fcgf_both:9.4f} {min(fcgf_both_runs):7.4f} "
             f"{fcgf_maps + fcgf_both:9.4f}"
         )
+        table.append({"voxels": num_voxels, "layer fwd s": round(layer_forward, 3), "layer f+b s": round(layer_both, 3),
+                      "layer map s": round(layer_map, 3), "FCGF maps s": round(fcgf_maps, 3),
+                      "FCGF fwd s": round(fcgf_forward, 3), "FCGF f+b s": round(fcgf_both, 3),
+                      "FCGF f+b best s": round(min(fcgf_both_runs), 3),
+                      "FCGF f+b + maps s": round(fcgf_maps + fcgf_both, 3)})  # fmt: skip
+    parameters = sum(p.numel() for p in model.parameters())
+    result.write({"timings": table, "fcgf_parameters": parameters}, args.json)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import statistics  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from results import ResultFile, add_json_argument  # noqa: E402  (benchmarks/ is on sys.path)
 
 from pipeline.synth.drive import simulate_drive  # noqa: E402
 from pipeline.synth.lidar import LIDARS, LabelledScene, sweep  # noqa: E402
@@ -59,7 +60,9 @@ def _time_sweep(world: World, scene: LabelledScene, name: str, n_frames: int) ->
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40, help="timed scans per sensor")
+    add_json_argument(parser, "bench_synth")
     args = parser.parse_args()
+    result = ResultFile.start("bench_synth", vars(args))
 
     world, build_s = _time_world(repeats=3)
     start = time.perf_counter()
@@ -73,13 +76,20 @@ def main() -> None:
     header = f"{'sensor':<8} {'rays/scan':>10} {'points/scan':>12} {'drive scans/s':>14} {'sweep scans/s':>14}"
     print(header)
     print("-" * len(header))
+    sensors = []
     for name, model in LIDARS.items():
         drive_rate, points = _time_drive(world, name, args.frames)
         sweep_rate = _time_sweep(world, scene, name, args.frames)
         rays = model.n_beams * model.azimuth_steps
         print(f"{name:<8} {rays:>10,} {points:>12,.0f} {drive_rate:>14.1f} {sweep_rate:>14.1f}")
+        sensors.append({"sensor": name, "rays/scan": rays, "points/scan": round(points),
+                        "drive scans/s": round(drive_rate, 1), "sweep scans/s": round(sweep_rate, 1)})  # fmt: skip
     print()
     print("drive: simulate_drive at the sensor rate (pose, moving-car scene, sweep); sweep: static scene only")
+    world_row = {"triangles": len(world.static.triangles), "buildings": len(world.buildings),
+                 "moving cars": len(world.movers), "build_world s": round(build_s, 2),
+                 "static scene + BVH s": round(bvh_s, 2)}  # fmt: skip
+    result.write({"sensors": sensors, "world": [world_row]}, args.json)
 
 
 if __name__ == "__main__":
