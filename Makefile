@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= runs/demo
 
-.PHONY: demo test lint bench clean browser
+.PHONY: demo test lint docs bench clean browser
 
 # the dashboard tests drive Debian's chromium through its chromedriver; installed where missing (root, as on CI)
 browser:
@@ -29,7 +29,12 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy schemas pipeline service workers
 
-test: lint browser
+# the docs site (dead links and pages left out of the nav fail it) and the figures against their result files
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet --site-dir site
+	$(BIN)/python benchmarks/render.py --check
+
+test: lint browser docs
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
@@ -37,4 +42,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_sparse_conv.py
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs site

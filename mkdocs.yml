@@ -1,0 +1,72 @@
+# The documentation site: `mkdocs build --strict` (run by `make test`) fails on dead links and pages left out of
+# the nav. The reference pages' tables are generated from the code by docs/hooks/reference.py at build time.
+site_name: caesar-labels
+site_description: A pseudo-label service for unsupervised LiDAR registration (CAESAR)
+repo_name: caesar-labels
+docs_dir: docs
+site_dir: site
+strict: true
+exclude_docs: |
+  hooks/
+hooks:
+  - docs/hooks/reference.py
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+  nav:
+    omitted_files: warn
+    not_found: warn
+    absolute_links: warn
+  links:
+    not_found: warn
+    absolute_links: warn
+    unrecognized_links: warn
+    anchors: warn
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+  palette:
+    primary: indigo
+markdown_extensions:
+  - admonition
+  - tables
+  - attr_list
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+plugins:
+  - search
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Guides:
+      - Label an archive: guides/labeling.md
+      - The service: guides/service.md
+      - Cluster and buckets: guides/cluster-and-buckets.md
+      - Query a store: guides/querying-stores.md
+      - Label confidence: guides/confidence.md
+      - The scan cache: guides/scan-cache.md
+  - Concepts:
+      - The method as implemented: concepts/method.md
+      - Architecture and data flow: concepts/architecture.md
+      - The label store: concepts/label-store.md
+  - Reference:
+      - Command line: reference/cli.md
+      - REST API: reference/rest-api.md
+      - Service settings: reference/settings.md
+      - Labeler and trainer configs: reference/configs.md
+  - Benchmarks:
+      - Overview: benchmarks/index.md
+      - Labelers and the loop: benchmarks/labelers.md
+      - Kernels and the scan cache: benchmarks/kernels.md
+      - Storage and the synthetic world: benchmarks/storage.md
+  - Development:
+      - Testing: development/testing.md
+      - Decisions not kept: development/decisions.md
