@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from bench_sparse_conv import median_seconds  # benchmarks/ is on sys.path when a script runs from there
+from results import ResultFile, add_json_argument
 from scipy.spatial import cKDTree
 
 from pipeline.archives import open_archive
@@ -117,7 +118,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--voxel", type=float, default=0.2, help="voxel size in metres")
+    add_json_argument(parser, "bench_dcrm_satr")
     args = parser.parse_args()
+    result_file = ResultFile.start("bench_dcrm_satr", vars(args))
     torch.set_num_threads(args.threads)
 
     source, target, T_target_source = kitti_pair(ARCHIVE if ARCHIVE.is_dir() else None)
@@ -195,6 +198,10 @@ def main() -> None:
         f"{inlier_ratio(after.dcrm.forward, *positions, T_target_source, args.voxel):.3f}; AR history "
         f"{[round(v, 3) for v in result.ar_history]}"
     )
+    stages = [{"stage": name, "seconds": round(seconds, 3)} for name, seconds in rows]
+    voxels = [{"source voxels": pair.source.num_voxels, "target voxels": pair.target.num_voxels,
+               "peak RSS MB": round(peak_rss_mb()), "SATR parameters": num_parameters(module)}]  # fmt: skip
+    result_file.write({"stages": stages, "pair": voxels}, args.json)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import torch
+from results import ResultFile, add_json_argument  # benchmarks/ is on sys.path when a script runs from there
 
 
 def main() -> None:
@@ -25,7 +26,9 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=8)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--steps", type=int, default=20, help="student optimiser steps to time")
+    add_json_argument(parser, "bench_gpu")
     args = parser.parse_args()
+    result = ResultFile.start("bench_gpu", vars(args))
     torch.backends.cuda.matmul.allow_tf32 = False
 
     from pipeline.archives import open_archive
@@ -99,6 +102,8 @@ def main() -> None:
     print(f"{'':<26}{'throughput':>16}{'peak MB':>10}")
     for label, throughput, peak in rows:
         print(f"{label:<26}{throughput:>16}{peak:>10}")
+    table = [{"what": label, "throughput": throughput, "peak MB": peak} for label, throughput, peak in rows]
+    result.write({"throughput": table, "voxels_per_scan": round(sum(voxels) / len(voxels))}, args.json)
 
 
 def _sync(device: str) -> None:

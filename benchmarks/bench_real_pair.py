@@ -21,6 +21,7 @@ from dataclasses import replace
 
 import torch
 from bench_scan_cache import REAL_SCAN, PairArchive, moved, real_scan, yaw_pose  # benchmarks/ is on sys.path
+from results import ResultFile, add_json_argument
 
 from pipeline.archives.formats import read_label
 from pipeline.labeler.base import make_labeler
@@ -78,7 +79,9 @@ def main() -> None:
     parser.add_argument("--shift", type=float, default=2.0, help="shift of the moved copy along x, metres")
     parser.add_argument("--batch", type=int, default=1, help="pairs labeled as one batch")
     parser.add_argument("--labelers", default="caesar,eyoc")
+    add_json_argument(parser, "bench_real_pair")
     args = parser.parse_args()
+    result = ResultFile.start("bench_real_pair", vars(args))
     torch.set_num_threads(args.threads)
     archive, pairs = labeled_pairs(args.yaw, args.shift, args.batch)
     voxel_size = build_teacher(None, small=True).config.voxel_size
@@ -93,8 +96,16 @@ def main() -> None:
     for name, r in rows.items():
         print(f"{name:<10}{r['seconds']:8.2f}" + "".join(f"{r[s]:9.2f}" for s in STAGES)
               + f"{r['em']:7d}{r['labels']:8d}{r['rre_deg']:9.3f}{r['rte_m']:8.3f}")  # fmt: skip
+    figures: dict[str, object] = {"labelers": [
+        {"labeler": name, "s/pair": round(r["seconds"], 2), **{f"{s} s": round(r[s], 2) for s in STAGES},
+         "EM it": r["em"], "labels": r["labels"], "RRE deg": round(r["rre_deg"], 3), "RTE m": round(r["rte_m"], 3)}
+        for name, r in rows.items()
+    ]}  # fmt: skip
     if "caesar" in rows and "eyoc" in rows:
-        print(f"CAESAR / EYOC-style time per pair: {rows['caesar']['seconds'] / rows['eyoc']['seconds']:.2f}x")
+        ratio = rows["caesar"]["seconds"] / rows["eyoc"]["seconds"]
+        print(f"CAESAR / EYOC-style time per pair: {ratio:.2f}x")
+        figures["caesar_over_eyoc"] = round(ratio, 2)
+    result.write(figures, args.json)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 from bench_labeler import archive_root, fill_cache, label_row  # benchmarks/ is on sys.path
+from results import ResultFile, add_json_argument
 
 KNOBS: dict[str, dict[str, Any]] = {
     "CAESAR (10 steps, 1024 queries)": {},
@@ -45,7 +46,9 @@ def main() -> None:
     parser.add_argument("--segmenter-checkpoint", default=None, help="built-in UNet checkpoint (default: oracle)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2, help="rows labeled at the same time")
+    add_json_argument(parser, "bench_satr_knobs")
     args = parser.parse_args()
+    result = ResultFile.start("bench_satr_knobs", vars(args))
     with tempfile.TemporaryDirectory() as tmp:
         common = {"root": str(archive_root(Path(tmp), args.root)), "layout": args.layout, "pairs": args.pairs,
                   "i_max": args.i_max, "teacher": None, "segmenter_checkpoint": args.segmenter_checkpoint,
@@ -63,6 +66,7 @@ def main() -> None:
     print(f"\n{num_pairs} pairs of {common['root']}, I <= {args.i_max}, small random-init teacher, F_sem: {semantics}, "
           f"seeds 0..{args.seeds - 1}, {args.threads} thread(s), {args.workers} rows at a time\n{HEADER}")  # fmt: skip
     baseline = np.mean([r["seconds_per_pair"] for r in results[next(iter(KNOBS))]])
+    table = []
     for name, runs in results.items():
         tir = [100 * r["tir"] for r in runs]
         seconds = float(np.mean([r["seconds_per_pair"] for r in runs]))
@@ -72,8 +76,12 @@ def main() -> None:
         rte = float(np.median([r["rte_m"] for r in runs]))
         print(f"{name:<33}{np.mean(tir):13.1f}{per_seed:>20}{rte:7.2f}{iterations:7.1f}{satr:8.2f}{seconds:8.2f}"
               f"{seconds / baseline:9.2f}x")  # fmt: skip
+        table.append({"row": name, "tIR % (mean)": round(float(np.mean(tir)), 1), "tIR % per seed": per_seed,
+                      "RTE m": round(rte, 2), "EM it": round(iterations, 1), "satr s": round(satr, 2),
+                      "s/pair": round(seconds, 2), "vs defaults": round(seconds / baseline, 2)})  # fmt: skip
     print("tIR: labels within 0.6 m under the ground truth; RTE: the median over seeds of each run's median label-pose "
           "error; EM it, satr s, s/pair: means over seeds")  # fmt: skip
+    result.write({"rows": table, "pairs": num_pairs}, args.json)
 
 
 if __name__ == "__main__":

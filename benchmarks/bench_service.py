@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+from results import ResultFile, add_json_argument  # benchmarks/ is on sys.path when a script runs from there
 
 ROOT = Path(__file__).resolve().parents[1]
 TOKEN = "bench-token-0123456789"
@@ -73,12 +74,23 @@ async def _burst(url: str, path: str, n: int) -> list[float]:
         return list(await asyncio.gather(*(one() for _ in range(n))))
 
 
-def _row(name: str, latencies: list[float], seconds: float) -> str:
+def _row(name: str, latencies: list[float], seconds: float) -> dict[str, Any]:
     ordered = sorted(latencies)
     p99 = ordered[max(0, int(0.99 * len(ordered)) - 1)]
+    return {
+        "route": name,
+        "requests": len(ordered),
+        "p50 ms": round(statistics.median(ordered), 1),
+        "p99 ms": round(p99, 1),
+        "max ms": round(ordered[-1], 1),
+        "req/s": round(len(ordered) / seconds),
+    }
+
+
+def _line(row: dict[str, Any]) -> str:
     return (
-        f"| {name:<42} | {len(ordered):>8} | {statistics.median(ordered):>8.1f} | {p99:>8.1f} | "
-        f"{ordered[-1]:>8.1f} | {len(ordered) / seconds:>8.0f} |"
+        f"| {row['route']:<42} | {row['requests']:>8} | {row['p50 ms']:>8.1f} | {row['p99 ms']:>8.1f} | "
+        f"{row['max ms']:>8.1f} | {row['req/s']:>8} |"
     )
 
 
@@ -86,7 +98,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3, help="bursts per route")
     parser.add_argument("--concurrency", type=int, default=200, help="requests per burst")
+    add_json_argument(parser, "bench_service")
     args = parser.parse_args()
+    result = ResultFile.start("bench_service", vars(args))
 
     from pipeline.synth.archive import SynthConfig, SynthSequence, synthesize
 
@@ -169,7 +183,8 @@ def main() -> None:
             log.close()
     print(f"| {'route':<42} | {'requests':>8} | {'p50 ms':>8} | {'p99 ms':>8} | {'max ms':>8} | {'req/s':>8} |")
     print(f"|{'-' * 44}|{'-' * 10}:|{'-' * 10}:|{'-' * 10}:|{'-' * 10}:|{'-' * 10}:|")
-    print("\n".join(rows))
+    print("\n".join(_line(row) for row in rows))
+    result.write({"routes": rows}, args.json)
 
 
 if __name__ == "__main__":

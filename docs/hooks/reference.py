@@ -89,9 +89,9 @@ def cli_markdown() -> str:
                 names = param.opts + param.secondary_opts if _is_option(param) else [(param.name or "").upper()]
                 opts = " / ".join(names)
                 kind = "flag" if _is_option(param) and param.is_flag else _param_type(param, ctx)
-                required = " (required)" if param.required else ""
+                default = "required" if param.required else _default(param)
                 help_text = getattr(param, "help", None) or ""
-                lines.append(f"| `{opts}`{required} | `{kind}` | {_default(param)} | {_cell(help_text)} |")
+                lines.append(f"| `{opts}` | `{kind}` | {default} | {_cell(help_text)} |")
             lines.append("")
     return "\n".join(lines)
 
