@@ -301,7 +301,9 @@ def main() -> None:
                    "reference / core": round(core["today"] / core["time"], 2),
                    "max |dT|": float(f"{core['max_dT']:.1e}")}  # fmt: skip
             if ransac is not None:
-                row |= {"RANSAC s": round(ransac["time"], 2), "RANSAC / sc2": round(ransac["time"] / sc2["time"], 1)}
+                row["RANSAC s"] = round(ransac["time"], 2)
+                row["RANSAC RRE deg"], row["RANSAC RTE m"] = round(ransac["rre"], 2), round(ransac["rte"], 2)
+                row["RANSAC / sc2"] = round(ransac["time"] / sc2["time"], 1)
             table.append(row)
     result.write({"sizes": table, "keypoints": list(sizes)}, args.json)
 
