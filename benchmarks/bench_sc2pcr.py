@@ -41,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from results import ResultFile, add_json_argument  # benchmarks/ is on sys.path when a script runs from there
 
 from pipeline.labeler.sc2pcr import (
     Hypotheses,
@@ -244,6 +243,9 @@ def measure(kind: str, n: int, folder: Path, args: argparse.Namespace) -> dict[s
 
 
 def main() -> None:
+    # imported here: tests load this module by path for its reference implementation, without benchmarks/ on sys.path
+    from results import ResultFile, add_json_argument
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
