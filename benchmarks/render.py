@@ -76,7 +76,7 @@ class Block:
 
 
 def _cell(value: Any) -> str:
-    if value is None:
+    if value is None or (isinstance(value, float) and value != value):  # no value, or NaN (not measured)
         return "-"
     if isinstance(value, bool):
         return "yes" if value else "no"

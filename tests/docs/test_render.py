@@ -27,6 +27,7 @@ RECORD = {
         "per_size": [
             {"size": 10, "wall s": 1.25, "note": None, "ok": True},
             {"size": 20, "wall s": 2.5, "note": "a|b", "ok": False},
+            {"size": 30, "wall s": float("nan"), "note": ["x", 1], "ok": True},
         ],
         "scalar": 3.0,
     },
@@ -50,7 +51,7 @@ def test_render_fills_the_table_and_footer(repo: Path) -> None:
     assert text.startswith("# Page\n\nBefore.\n\n<!-- render: results/bench_x.json#per_size -->\n")
     assert text.endswith("<!-- /render -->\n\nAfter.\n")
     table = "| size | wall s | note | ok |\n|---|---|---|---|\n| 10 | 1.25 | - | yes |\n| 20 | 2.5 | a\\|b | no |"
-    assert table in text
+    assert table + "\n| 30 | - | x, 1 | yes |" in text
     footer = text.split("<sub>")[1].split("</sub>")[0]
     assert "2026-12-24" in footer and "commit 0123456" in footer and "Some CPU 9000, 2 cores" in footer
     assert "load 1.5 before, 2.25 after" in footer
@@ -97,7 +98,7 @@ def test_columns_and_rows_options(repo: Path) -> None:
         ("results/bench_x.json#scalar", "results/bench_x.json#scalar is not a non-empty list of rows"),
         ("results/bench_x.json", "is not PATH#KEY"),
         ("results/bench_x.json#per_size | columns: size; speed", "has no columns ['speed']"),
-        ("results/bench_x.json#per_size | rows: 30", "has no rows ['30'] in column 'size'"),
+        ("results/bench_x.json#per_size | rows: 40", "has no rows ['40'] in column 'size'"),
         ("results/bench_x.json#per_size | sort: size", "unknown option 'sort'"),
     ],
 )
