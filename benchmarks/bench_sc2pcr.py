@@ -249,6 +249,9 @@ def measure(kind: str, n: int, folder: Path, args: argparse.Namespace) -> dict[s
 
 
 def main() -> None:
+    # imported here: tests load this module by path for its reference implementation, without benchmarks/ on sys.path
+    from results import ResultFile, add_json_argument
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
@@ -262,10 +265,14 @@ def main() -> None:
     parser.add_argument("--child", choices=["sc2", "core", "ransac"], help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--folder", help=argparse.SUPPRESS)
+    add_json_argument(parser, "bench_sc2pcr")
     args = parser.parse_args()
     if args.child:
         child(args)
         return
+    settings = {key: value for key, value in vars(args).items() if key not in ("child", "n", "folder")}
+    result = ResultFile.start("bench_sc2pcr", settings)
+    table = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         make_pair(folder, args.seed)
@@ -296,6 +303,17 @@ def main() -> None:
                     f"{ransac['time'] / sc2['time']:>10.2f}"
                 )
             print(line, flush=True)
+            row = {"N": n, "sc2 s": round(sc2["time"], 3), "sc2 cold s": round(sc2["cold"], 2),
+                   "sc2 peak MB": round(sc2["peak_mb"]), "RRE deg": round(sc2["rre"], 2), "RTE m": round(sc2["rte"], 2),
+                   "core s": round(core["time"], 3), "reference s": round(core["today"], 3),
+                   "reference / core": round(core["today"] / core["time"], 2),
+                   "max |dT|": float(f"{core['max_dT']:.1e}")}  # fmt: skip
+            if ransac is not None:
+                row["RANSAC s"] = round(ransac["time"], 2)
+                row["RANSAC RRE deg"], row["RANSAC RTE m"] = round(ransac["rre"], 2), round(ransac["rte"], 2)
+                row["RANSAC / sc2"] = round(ransac["time"] / sc2["time"], 1)
+            table.append(row)
+    result.write({"sizes": table, "keypoints": list(sizes)}, args.json)
 
 
 if __name__ == "__main__":

@@ -4,9 +4,11 @@ a store that is still being labeled, in this process or on data-parallel ranks (
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, NoReturn
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+from service.cli_common import SeedOpt, SmallOpt, bad_input
 
 if TYPE_CHECKING:
     from pipeline.archives.base import Archive
@@ -37,7 +39,7 @@ def fit(
     cache_root: Annotated[
         str | None, typer.Option(help="scan cache SPD reads F_sem from (default: the labeling job's)")
     ] = None,
-    small: Annotated[bool, typer.Option(help="the narrow FCGF (16/32/64/96) for CPU runs")] = True,
+    small: SmallOpt = False,
     spd: Annotated[bool, typer.Option(help="the student's SPD distillation (store epochs with I_max > 1)")] = True,
     min_confidence: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="skip pairs whose label confidence is below this")
@@ -69,7 +71,7 @@ def fit(
     gpus_per_worker: Annotated[float, typer.Option(min=0.0, help="GPUs per Ray rank")] = 0.0,
     threads: Annotated[int | None, typer.Option(min=1, help="torch threads per rank (default: 1 with ranks)")] = None,
     device: Annotated[str, typer.Option(help="torch device: cpu, cuda (ranks spread over the GPUs), cuda:N")] = "cpu",
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: SeedOpt = 0,
 ) -> None:
     """Train a student FCGF on a label store's committed epochs; best.pt is chosen on the validation split."""
     from pydantic import ValidationError
@@ -101,16 +103,16 @@ def fit(
             val_pairs_per_bin=val_pairs_per_bin,
         )
     except ValidationError as error:
-        _fail(str(error))
+        bad_input(str(error))
     held = [name for name in (FIT_STATE, STATE_FILE) if (out / name).exists()]
     if held and not resume:
-        _fail(f"{out} holds a run ({', '.join(held)}): pass --resume to continue it, or give another --out")
+        bad_input(f"{out} holds a run ({', '.join(held)}): pass --resume to continue it, or give another --out")
     archive = _open_archive(spec)
     try:
         for epoch in chosen:  # every chosen epoch before the first step: a bad one fails the run now, not later
             check_epoch(labels, epoch, archive)
     except FitInputError as error:
-        _fail(str(error))
+        bad_input(str(error))
     ranked = processes > 1 or ray_address is not None
     if ray_address is not None:
         from workers.cluster import connect
@@ -137,19 +139,13 @@ def fit(
             records = run.run(plan, on_epoch=lambda r: typer.echo(f"epoch {r.epoch}: " + ", ".join(
                 f"{k} {v}" for k, v in describe(r).items())))  # fmt: skip
         except FitInputError as error:
-            _fail(str(error))
+            bad_input(str(error))
     finally:
         if ranks is not None:
             ranks.close()
     if not records:
-        _fail(f"store {labels.uri}: no epoch was trained (none committed, none landed within --follow-timeout)")
+        bad_input(f"store {labels.uri}: no epoch was trained (none committed, none landed within --follow-timeout)")
     typer.echo(f"\nrun folder: {out}\n  best student: {out / 'checkpoints' / 'best.pt'}\n  epochs: {out}/epochs.csv")
-
-
-def _fail(message: str) -> NoReturn:
-    """Bad input: one line on stderr, exit code 2 (a usage error), before any training."""
-    typer.echo(f"Error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 def _open_store(uri: str) -> LabelStore:
@@ -158,7 +154,7 @@ def _open_store(uri: str) -> LabelStore:
     try:
         return open_store(uri)
     except StoreError as error:
-        _fail(f"store {uri}: {error}")
+        bad_input(f"store {uri}: {error}")
 
 
 def _chosen_epochs(store: LabelStore, values: list[str] | None, follow: bool) -> list[int]:
@@ -168,23 +164,23 @@ def _chosen_epochs(store: LabelStore, values: list[str] | None, follow: bool) ->
     try:
         committed = store.epochs()
     except StoreError as error:
-        _fail(f"store {store.uri}: {error}")
+        bad_input(f"store {store.uri}: {error}")
     if not values:
         if not committed and not follow:
-            _fail(f"store {store.uri}: no committed epoch (label one first, or --follow the labeling)")
+            bad_input(f"store {store.uri}: no committed epoch (label one first, or --follow the labeling)")
         return committed
     chosen: list[int] = []
     for value in values:
         first, sep, last = value.partition("-")
         if not first.isdigit() or (sep and not last.isdigit()):
-            _fail(f"--store-epoch {value!r}: expected an epoch N or a range A-B")
+            bad_input(f"--store-epoch {value!r}: expected an epoch N or a range A-B")
         start, end = int(first), int(last) if sep else int(first)
         if end < start:
-            _fail(f"--store-epoch {value!r}: the range ends before it starts")
+            bad_input(f"--store-epoch {value!r}: the range ends before it starts")
         chosen.extend(range(start, end + 1))
     missing = [e for e in chosen if e not in committed]
     if missing:
-        _fail(f"store {store.uri}: epoch {missing[0]} is not committed (committed epochs: {committed})")
+        bad_input(f"store {store.uri}: epoch {missing[0]} is not committed (committed epochs: {committed})")
     return chosen
 
 
@@ -209,7 +205,7 @@ def _labeling_spec(
     try:
         recorded: dict[str, object] = dict(store.epoch(first).manifest.job_spec) if first is not None else {}
     except (StoreError, StoreVersionError) as error:
-        _fail(f"store {store.uri}: epoch {first} cannot be read: {error}")
+        bad_input(f"store {store.uri}: epoch {first} cannot be read: {error}")
     fields: dict[str, object] = {
         "pairs": PairSelection(), "teacher": TeacherSpec(version="fit"), "labeler": "nn", "store": store.uri,
     } | {k: v for k, v in recorded.items() if k in JobSpec.model_fields}  # fmt: skip
@@ -218,7 +214,7 @@ def _labeling_spec(
 
         fields["archive_root"] = _archive_root(root)
     elif "archive_root" not in fields:
-        _fail(f"store {store.uri}: its manifest names no archive root; give --root")
+        bad_input(f"store {store.uri}: its manifest names no archive root; give --root")
     if dataset is not None:
         fields["dataset"] = dataset
     if segmenter is not None:
@@ -232,7 +228,7 @@ def _labeling_spec(
     try:
         return JobSpec.model_validate(fields)
     except ValidationError as error:
-        _fail(f"store {store.uri}: the labeling job in its manifest does not validate here: {error}")
+        bad_input(f"store {store.uri}: the labeling job in its manifest does not validate here: {error}")
 
 
 def _open_archive(spec: JobSpec) -> Archive:
@@ -241,7 +237,7 @@ def _open_archive(spec: JobSpec) -> Archive:
     try:
         return open_archive(spec.dataset, spec.archive_root)
     except (ArchiveError, ValueError, OSError) as error:
-        _fail(f"archive {spec.archive_root}: {error} (give --root where the store's scans are)")
+        bad_input(f"archive {spec.archive_root}: {error} (give --root where the store's scans are)")
 
 
 def _spd_inputs(spec: JobSpec, voxel_size: float, device: str) -> tuple[Segmenter | None, ScanCache | None]:
@@ -254,5 +250,5 @@ def _spd_inputs(spec: JobSpec, voxel_size: float, device: str) -> tuple[Segmente
     try:
         semantics = make_segmenter(spec.segmenter.name, spec.segmenter.checkpoint, device)
     except (SegmenterError, ValueError, OSError) as error:
-        _fail(f"segmenter {spec.segmenter.name} ({spec.segmenter.checkpoint}): {error}")
+        bad_input(f"segmenter {spec.segmenter.name} ({spec.segmenter.checkpoint}): {error}")
     return semantics, job_cache(spec, semantics, voxel_size)

@@ -24,7 +24,7 @@ from workers.fit import FIT_STATE
 from workers.store import open_store
 
 runner = CliRunner()
-TINY = ["--batch-size", "1", "--val-pairs-per-bin", "1"]
+TINY = ["--small", "--batch-size", "1", "--val-pairs-per-bin", "1"]
 
 
 def fit(*args: object) -> tuple[int, str]:
