@@ -47,26 +47,34 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Guides:
+      - Install, the wheel and the image: guides/install.md
       - Label an archive: guides/labeling.md
+      - Your own archive (folders): guides/own-archive.md
       - The service: guides/service.md
       - Cluster and buckets: guides/cluster-and-buckets.md
       - Query a store: guides/querying-stores.md
       - Label confidence: guides/confidence.md
       - The scan cache: guides/scan-cache.md
+      - Train a student: guides/training.md
+      - At archive scale: guides/scale.md
   - Concepts:
       - The method as implemented: concepts/method.md
       - Architecture and data flow: concepts/architecture.md
       - The label store: concepts/label-store.md
+      - The evaluation protocol: concepts/evaluation-protocol.md
   - Reference:
       - Command line: reference/cli.md
       - REST API: reference/rest-api.md
       - Service settings: reference/settings.md
       - Labeler and trainer configs: reference/configs.md
+      - Exit codes: reference/exit-codes.md
   - Benchmarks:
       - Overview: benchmarks/index.md
       - Labelers and the loop: benchmarks/labelers.md
       - Kernels and the scan cache: benchmarks/kernels.md
       - Storage and the synthetic world: benchmarks/storage.md
+      - Cost at scale: benchmarks/scale.md
   - Development:
       - Testing: development/testing.md
+      - Plugins: development/plugins.md
       - Decisions not kept: development/decisions.md

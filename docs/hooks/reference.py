@@ -249,7 +249,8 @@ def labelers_markdown() -> str:
     for row, overrides in ABLATIONS.items():
         options = ", ".join(f"`{option}`" for option in _options(overrides)) or "(the defaults)"
         lines.append(f"| {_cell(row)} | {options} |")
-    for name, (config_type, _) in sorted(LABELERS.items()):
+    for name, factory in sorted(LABELERS.items()):
+        config_type = factory.config_type
         lines += ["", f"## Labeler `{name}` ({config_type.__name__})", ""]
         if config_type.__doc__:
             lines += [" ".join(config_type.__doc__.split()), ""]
