@@ -210,35 +210,34 @@ def _manifest_key(store: Any, epoch: int) -> str:
     return dump() if callable(dump) else repr(manifest)
 
 
+_STATS_COLUMNS = "pair_id, sequence, source, target, status, error, teacher_version, distance_m, " + ", ".join(
+    dict.fromkeys(QUANTILE_COLUMNS)
+)
+
+
 def _compute(store: Any, name: str, epoch: int, failed_limit: int) -> EpochStats:
     db = store.connect()
     try:
-        where = "WHERE epoch = ?"
-        by_status = dict(db.execute(f"SELECT status, count(*) FROM pairs {where} GROUP BY status", [epoch]).fetchall())
-        teachers = [
-            str(t)
-            for (t,) in db.execute(f"SELECT DISTINCT teacher_version FROM pairs {where} ORDER BY 1", [epoch]).fetchall()
-        ]
-        rows = db.execute(
-            f"SELECT {_bin_case()} AS bin, status, count(*) FROM pairs {where} GROUP BY ALL", [epoch]
-        ).fetchall()
+        # one scan of the epoch's files into memory (its scalar columns only); every aggregate below reads that
+        db.execute(f"CREATE TEMP TABLE e AS SELECT {_STATS_COLUMNS} FROM pairs WHERE epoch = ?", [epoch])
+        by_status = dict(db.execute("SELECT status, count(*) FROM e GROUP BY status").fetchall())
+        teachers = [str(t) for (t,) in db.execute("SELECT DISTINCT teacher_version FROM e ORDER BY 1").fetchall()]
+        rows = db.execute(f"SELECT {_bin_case()} AS bin, status, count(*) FROM e GROUP BY ALL").fetchall()
         per_bin = {
             b: rest
             for b, *rest in db.execute(
                 f"SELECT {_bin_case()} AS bin, median(gt_inlier_ratio), median(confidence) FILTER (status = 'ok'), "
-                f"count(*) FILTER (status = 'ok' AND confidence < {LOW_CONFIDENCE}) FROM pairs {where} GROUP BY ALL",
-                [epoch],
+                f"count(*) FILTER (status = 'ok' AND confidence < {LOW_CONFIDENCE}) FROM e GROUP BY ALL"
             ).fetchall()
         }
         levels = "[" + ", ".join(str(q) for q in QUANTILES) + "]"
         quantile_sql = ", ".join(f"quantile_cont({c}, {levels})" for c in QUANTILE_COLUMNS)
-        values = db.execute(f"SELECT {quantile_sql} FROM pairs {where} AND status = 'ok'", [epoch]).fetchone()
-        failed_where = f"{where} AND status <> 'ok'"
-        failed_total_row = db.execute(f"SELECT count(*) FROM pairs {failed_where}", [epoch]).fetchone()
+        values = db.execute(f"SELECT {quantile_sql} FROM e WHERE status = 'ok'").fetchone()
+        failed_total_row = db.execute("SELECT count(*) FROM e WHERE status <> 'ok'").fetchone()
         failed = db.execute(
-            f"SELECT pair_id, sequence, source, target, status, coalesce(error, '') FROM pairs {failed_where} "
+            "SELECT pair_id, sequence, source, target, status, coalesce(error, '') FROM e WHERE status <> 'ok' "
             "ORDER BY pair_id LIMIT ?",
-            [epoch, failed_limit],
+            [failed_limit],
         ).fetchall()
     finally:
         db.close()
