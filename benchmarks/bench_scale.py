@@ -19,7 +19,8 @@ Parts (``--part``, one per run, each with its own result file ``benchmarks/resul
 - ``cache``: the scan cache's bytes per scan on a synthetic HDL-64E scan (float16 and float32) and for a
   KITTI-size archive, and ``prune_cache`` bringing a cache under a size cap.
 - ``store``: DuckDB statistics of one epoch against its rows (``--rows``, shards of 1000 rows), before and after
-  ``compact_epoch``: connect + first query, the service's statistics, and the REST statistics route.
+  ``compact_epoch``: connect + first query, the service's statistics and the REST statistics route, in wall time
+  and in this process's CPU time (the REST service runs in a thread of it).
 
     nice .venv/bin/python benchmarks/bench_scale.py --part jobs [--shards 10 100 1000 10000]
     .venv/bin/python benchmarks/bench_scale.py --part plan
@@ -558,7 +559,7 @@ def part_cache(args: argparse.Namespace) -> dict[str, Any]:
 # ---- part "store" ------------------------------------------------------------------------------------------------
 
 
-def part_store(args: argparse.Namespace) -> dict[str, Any]:
+def part_store(args: argparse.Namespace, partial: Any = None) -> dict[str, Any]:
     from bench_workers import synthetic_store
 
     from service.stores import _compute
@@ -576,35 +577,32 @@ def part_store(args: argparse.Namespace) -> dict[str, Any]:
                 compact_epoch(store, 0)
                 compact_s = time.perf_counter() - start
             files = len(store.epoch(0).manifest.files)
-            start = time.perf_counter()
-            con = store.connect()
-            con.execute("SELECT status, count(*) FROM pairs GROUP BY ALL").fetchall()
-            first = time.perf_counter() - start
-            con.close()
-            times = []
-            for _ in range(3):
-                start = time.perf_counter()
-                stats = _compute(store, "bench", 0, 100)
-                times.append(time.perf_counter() - start)
+            first = cost(connect_and_query, store)
+            stats = [cost(_compute, store, "bench", 0, 100) for _ in range(3)]
             # the REST route (its first answer per manifest is computed, later ones come from its cache) and the
             # dashboard's store page: the page, the store list, then the statistics
             stats_route = f"/stores/store-{n}/epochs/0/stats"
-            route_ms = timed_get(args.port, stats_route)
-            page_ms = sum(timed_get(args.port, path) for path in ("/ui", "/stores", stats_route))
+            route = cost(http_get, args.port, stats_route)
+            page = cost(http_get, args.port, "/ui", "/stores", stats_route)
             rows.append(
                 {
                     "rows": n,
                     "layout": layout,
                     "files": files,
                     "compact_s": round(compact_s, 1) if layout == "compacted" else None,
-                    "connect_first_query_ms": round(1000 * first, 1),
-                    "stats_ms": round(1000 * statistics.median(times), 1),
-                    "rest_stats_first_ms": round(route_ms, 1),
-                    "dashboard_store_page_ms": round(page_ms, 1),
-                    "pairs_counted": stats.pairs,
+                    "connect_first_query_ms": round(1000 * first[0], 1),
+                    "connect_first_query_cpu_ms": round(1000 * first[1], 1),
+                    "stats_ms": round(1000 * statistics.median(w for w, _, _ in stats), 1),
+                    "stats_cpu_ms": round(1000 * statistics.median(c for _, c, _ in stats), 1),
+                    "rest_stats_first_ms": round(1000 * route[0], 1),
+                    "rest_stats_first_cpu_ms": round(1000 * route[1], 1),
+                    "dashboard_store_page_ms": round(1000 * page[0], 1),
+                    "pairs_counted": stats[0][2].pairs,
                 }
             )
             print(rows[-1], flush=True)
+        if partial is not None:
+            partial({"store_stats": rows})  # each size's rows on disk as soon as measured (the 1M store is slow)
     server.should_exit = True
     server.thread.join(timeout=30)
     return {"store_stats": rows}
@@ -626,11 +624,24 @@ def serve_in_thread(work: Path, port: int) -> Any:
     return server
 
 
-def timed_get(port: int, path: str) -> float:
-    start = time.perf_counter()
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=120) as response:
-        response.read()
-    return 1000 * (time.perf_counter() - start)
+def cost(call: Any, *args: Any) -> tuple[float, float, Any]:
+    """(wall seconds, this process's CPU seconds over all its threads, result) of ``call(*args)``: the CPU time
+    is what a machine shared with other jobs does not inflate much."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = call(*args)
+    return time.perf_counter() - wall, time.process_time() - cpu, result
+
+
+def connect_and_query(store: Any) -> None:
+    con = store.connect()
+    con.execute("SELECT status, count(*) FROM pairs GROUP BY ALL").fetchall()
+    con.close()
+
+
+def http_get(port: int, *paths: str) -> None:
+    for path in paths:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=300) as response:
+            response.read()
 
 
 # ---- main --------------------------------------------------------------------------------------------------------
@@ -662,7 +673,10 @@ def main() -> int:
     settings = {k: v for k, v in vars(args).items() if not k.startswith("child") and k not in ("address", "serve")}
     result = ResultFile.start(f"bench_scale_{args.part}", settings)
     parts = {"jobs": part_jobs, "plan": part_plan, "cache": part_cache, "store": part_store}
-    figures = parts[args.part](args)
+    if args.part == "store":
+        figures = part_store(args, lambda done: result.write(done, args.json))
+    else:
+        figures = parts[args.part](args)
     for name, table in figures.items():
         print(f"\n{name}")
         for row in table:
