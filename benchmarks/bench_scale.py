@@ -44,7 +44,7 @@ import time
 import tracemalloc
 import urllib.request
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -243,7 +243,8 @@ def child(args: argparse.Namespace) -> int:
         ray_address=args.address,
         progress_interval_s=1.0,
     )
-    server = uvicorn.Server(uvicorn.Config(create_app(settings, run_job=run), port=args.port, log_level="warning"))
+    app = create_app(settings, run_job=cast(Any, run))
+    server = uvicorn.Server(uvicorn.Config(app, port=args.port, log_level="warning"))
     threading.Thread(target=_stop_when_written, args=(server, Path(args.child_out)), daemon=True).start()
     server.run()
     return 0
@@ -523,7 +524,7 @@ def part_cache(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     for precision in ("float16", "float32"):
         root = work / f"cache-{precision}"
-        cache = ScanCache(root, segmenter, segmenter_hash("unet", None), 0.3, precision=precision)  # type: ignore[arg-type]
+        cache = ScanCache(root, segmenter, segmenter_hash("unet", None), 0.3, precision=precision)
         for scan in scans:
             cache.cues(scan)
         [size] = cache_stats(root)
@@ -567,7 +568,7 @@ def part_store(args: argparse.Namespace, partial: Any = None) -> dict[str, Any]:
 
     work = Path(tempfile.mkdtemp(prefix="caesar-store-"))
     (work / "stores").mkdir()
-    server = serve_in_thread(work, args.port)
+    server, thread = serve_in_thread(work, args.port)
     rows = []
     for n in args.rows:
         store = synthetic_store(work / "stores" / f"store-{n}", n, args.labels)
@@ -604,11 +605,11 @@ def part_store(args: argparse.Namespace, partial: Any = None) -> dict[str, Any]:
         if partial is not None:
             partial({"store_stats": rows})  # each size's rows on disk as soon as measured (the 1M store is slow)
     server.should_exit = True
-    server.thread.join(timeout=30)
+    thread.join(timeout=30)
     return {"store_stats": rows}
 
 
-def serve_in_thread(work: Path, port: int) -> Any:
+def serve_in_thread(work: Path, port: int) -> tuple[Any, threading.Thread]:
     """The REST service on 127.0.0.1:``port`` over the stores under ``work/stores`` (a real uvicorn server)."""
     import uvicorn
 
@@ -617,11 +618,11 @@ def serve_in_thread(work: Path, port: int) -> Any:
 
     settings = Settings(data_roots=(work,), store_roots=(work / "stores",), job_db=work / "jobs.duckdb", no_auth=True)
     server = uvicorn.Server(uvicorn.Config(create_app(settings), port=port, log_level="warning"))
-    server.thread = threading.Thread(target=server.run, daemon=True)
-    server.thread.start()
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
     while not server.started:
         time.sleep(0.05)
-    return server
+    return server, thread
 
 
 def cost(call: Any, *args: Any) -> tuple[float, float, Any]:
