@@ -570,8 +570,10 @@ def part_store(args: argparse.Namespace, partial: Any = None) -> dict[str, Any]:
     (work / "stores").mkdir()
     server, thread = serve_in_thread(work, args.port)
     rows = []
+    seed_store = synthetic_store(work / "seed", SEED_SHARDS * 1000, args.labels)
+    seed_tables = [pa_table_of(seed_store, f) for f in seed_store.epoch(0).files]
     for n in args.rows:
-        store = synthetic_store(work / "stores" / f"store-{n}", n, args.labels)
+        store = repeated_store(work / "stores" / f"store-{n}", n, seed_tables)
         for layout in ("shard files", "compacted"):
             if layout == "compacted":
                 start = time.perf_counter()
@@ -607,6 +609,39 @@ def part_store(args: argparse.Namespace, partial: Any = None) -> dict[str, Any]:
     server.should_exit = True
     thread.join(timeout=30)
     return {"store_stats": rows}
+
+
+SEED_SHARDS = 10  # distinct synthetic shard files; larger stores repeat them with new pair ids
+
+
+def pa_table_of(store: Any, rel: str) -> Any:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pipeline import objstore
+
+    return pq.read_table(pa.BufferReader(objstore.read_bytes(store.location(rel))))
+
+
+def repeated_store(path: Path, rows: int, tables: list[Any], shard_rows: int = 1000) -> Any:
+    """A store of ``rows`` pairs in shards of ``shard_rows``: the seed shards in turn, each row's pair id (and
+    source and target frame) made unique, written with the store's own writer."""
+    import pyarrow as pa
+
+    from workers.store import open_store
+
+    store = open_store(str(path), create=True)
+    store.claim_epoch(0, "t-synth", "synthetic", "bench")
+    for shard in range(-(-rows // shard_rows)):
+        table = tables[shard % len(tables)].slice(0, min(shard_rows, rows - shard * shard_rows))
+        frames = pa.array(np.arange(shard * shard_rows, shard * shard_rows + len(table), dtype=np.int32))
+        ids = pa.array([f"{shard // 100:02d}/{f:06d}-{f + 1:06d}" for f in frames.to_pylist()])
+        for name, column in (("pair_id", ids), ("source", frames), ("target", pa.compute.add(frames, 1))):
+            i = table.schema.get_field_index(name)
+            table = table.set_column(i, table.schema.field(i), column.cast(table.schema.field(i).type))
+        store.write_shard(table, 0, "t-synth", shard, 0, "bench")
+    store.write_manifest(0, shards_planned=-(-rows // shard_rows))
+    return store
 
 
 def serve_in_thread(work: Path, port: int) -> tuple[Any, threading.Thread]:
