@@ -325,10 +325,13 @@ class LabelStore:
         claim = self.claim(epoch)
         if claim is None:
             return []
-        keep = {r.file for r in self.commit_records(epoch).values()}
         manifest = self._read_record(MANIFEST_FILE.format(epoch=epoch), EpochManifest)
+        keep: set[str] = set()
         if manifest is not None:  # compacted files, and retired shard files until remove_retired
-            keep |= {f.path for f in manifest.files} | set(manifest.retired_files)
+            keep = {f.path for f in manifest.files} | set(manifest.retired_files)
+        if manifest is None or not manifest.complete:
+            # a complete manifest lists every shard's committed file already (every shard has its one record)
+            keep |= {r.file for r in self.commit_records(epoch).values()}
         data_dir = DATA_DIR.format(teacher=claim.teacher_version, epoch=epoch)
         removed = []
         for rel in (f"{data_dir}/{f}" for f in objstore.list_files(self.location(data_dir))):

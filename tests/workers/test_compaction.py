@@ -85,7 +85,9 @@ def test_a_job_rerun_keeps_the_compacted_epoch(store: LabelStore) -> None:  # no
     compacted = store.epoch(0).manifest
     # what the driver does when a job reruns on a finished epoch: publish from the commit records, collect garbage
     assert store.write_manifest(0, shards_planned=SHARDS) == compacted
-    store.collect_garbage(0)
+    stray = "teacher=t0/epoch=0/shard=00003/part-00003-7.parquet"  # a losing attempt's file
+    objstore.write_bytes(store.location(stray), b"not listed anywhere")
+    assert store.collect_garbage(0) == [stray]
     assert store.epoch(0).manifest == compacted
     assert all(objstore.exists(store.location(f)) for f in (*compacted.retired_files, *store.epoch(0).files))
     again = compact_epoch(store, 0)  # already compacted: nothing to do
