@@ -18,7 +18,8 @@ Parts (``--part``, one per run, each with its own result file ``benchmarks/resul
   for the evaluation protocol.
 - ``cache``: the scan cache's bytes per scan on a synthetic HDL-64E scan (float16 and float32) and for a
   KITTI-size archive, and ``prune_cache`` bringing a cache under a size cap.
-- ``store``: DuckDB statistics of one epoch against its rows (``--rows``, shards of 1000 rows), before and after
+- ``store``: DuckDB statistics of one epoch against its rows (``--rows``, shards of 1000 rows: ten seed shards
+  repeated with new pair ids), before and after
   ``compact_epoch``: connect + first query, the service's statistics and the REST statistics route, in wall time
   and in this process's CPU time (the REST service runs in a thread of it).
 
