@@ -18,8 +18,10 @@ Parts (``--part``, one per run, each with its own result file ``benchmarks/resul
   for the evaluation protocol.
 - ``cache``: the scan cache's bytes per scan on a synthetic HDL-64E scan (float16 and float32) and for a
   KITTI-size archive, and ``prune_cache`` bringing a cache under a size cap.
-- ``store``: DuckDB statistics of one epoch against its rows (``--rows``, shards of 1000 rows), before and after
-  ``compact_epoch``: connect + first query, the service's statistics, and the REST statistics route.
+- ``store``: DuckDB statistics of one epoch against its rows (``--rows``, shards of 1000 rows: ten seed shards
+  repeated with new pair ids), before and after
+  ``compact_epoch``: connect + first query, the service's statistics and the REST statistics route, in wall time
+  and in this process's CPU time (the REST service runs in a thread of it).
 
     nice .venv/bin/python benchmarks/bench_scale.py --part jobs [--shards 10 100 1000 10000]
     .venv/bin/python benchmarks/bench_scale.py --part plan
@@ -43,7 +45,7 @@ import time
 import tracemalloc
 import urllib.request
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -242,7 +244,8 @@ def child(args: argparse.Namespace) -> int:
         ray_address=args.address,
         progress_interval_s=1.0,
     )
-    server = uvicorn.Server(uvicorn.Config(create_app(settings, run_job=run), port=args.port, log_level="warning"))
+    app = create_app(settings, run_job=cast(Any, run))
+    server = uvicorn.Server(uvicorn.Config(app, port=args.port, log_level="warning"))
     threading.Thread(target=_stop_when_written, args=(server, Path(args.child_out)), daemon=True).start()
     server.run()
     return 0
@@ -522,7 +525,7 @@ def part_cache(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     for precision in ("float16", "float32"):
         root = work / f"cache-{precision}"
-        cache = ScanCache(root, segmenter, segmenter_hash("unet", None), 0.3, precision=precision)  # type: ignore[arg-type]
+        cache = ScanCache(root, segmenter, segmenter_hash("unet", None), 0.3, precision=precision)
         for scan in scans:
             cache.cues(scan)
         [size] = cache_stats(root)
@@ -558,7 +561,7 @@ def part_cache(args: argparse.Namespace) -> dict[str, Any]:
 # ---- part "store" ------------------------------------------------------------------------------------------------
 
 
-def part_store(args: argparse.Namespace) -> dict[str, Any]:
+def part_store(args: argparse.Namespace, partial: Any = None) -> dict[str, Any]:
     from bench_workers import synthetic_store
 
     from service.stores import _compute
@@ -566,51 +569,83 @@ def part_store(args: argparse.Namespace) -> dict[str, Any]:
 
     work = Path(tempfile.mkdtemp(prefix="caesar-store-"))
     (work / "stores").mkdir()
-    server = serve_in_thread(work, args.port)
+    server, thread = serve_in_thread(work, args.port)
     rows = []
+    seed_store = synthetic_store(work / "seed", SEED_SHARDS * 1000, args.labels)
+    seed_tables = [pa_table_of(seed_store, f) for f in seed_store.epoch(0).files]
     for n in args.rows:
-        store = synthetic_store(work / "stores" / f"store-{n}", n, args.labels)
+        store = repeated_store(work / "stores" / f"store-{n}", n, seed_tables)
         for layout in ("shard files", "compacted"):
             if layout == "compacted":
                 start = time.perf_counter()
                 compact_epoch(store, 0)
                 compact_s = time.perf_counter() - start
             files = len(store.epoch(0).manifest.files)
-            start = time.perf_counter()
-            con = store.connect()
-            con.execute("SELECT status, count(*) FROM pairs GROUP BY ALL").fetchall()
-            first = time.perf_counter() - start
-            con.close()
-            times = []
-            for _ in range(3):
-                start = time.perf_counter()
-                stats = _compute(store, "bench", 0, 100)
-                times.append(time.perf_counter() - start)
+            first = cost(connect_and_query, store)
+            stats = [cost(_compute, store, "bench", 0, 100) for _ in range(3)]
             # the REST route (its first answer per manifest is computed, later ones come from its cache) and the
             # dashboard's store page: the page, the store list, then the statistics
             stats_route = f"/stores/store-{n}/epochs/0/stats"
-            route_ms = timed_get(args.port, stats_route)
-            page_ms = sum(timed_get(args.port, path) for path in ("/ui", "/stores", stats_route))
+            route = cost(http_get, args.port, stats_route)
+            page = cost(http_get, args.port, "/ui", "/stores", stats_route)
             rows.append(
                 {
                     "rows": n,
                     "layout": layout,
                     "files": files,
                     "compact_s": round(compact_s, 1) if layout == "compacted" else None,
-                    "connect_first_query_ms": round(1000 * first, 1),
-                    "stats_ms": round(1000 * statistics.median(times), 1),
-                    "rest_stats_first_ms": round(route_ms, 1),
-                    "dashboard_store_page_ms": round(page_ms, 1),
-                    "pairs_counted": stats.pairs,
+                    "connect_first_query_ms": round(1000 * first[0], 1),
+                    "connect_first_query_cpu_ms": round(1000 * first[1], 1),
+                    "stats_ms": round(1000 * statistics.median(w for w, _, _ in stats), 1),
+                    "stats_cpu_ms": round(1000 * statistics.median(c for _, c, _ in stats), 1),
+                    "rest_stats_first_ms": round(1000 * route[0], 1),
+                    "rest_stats_first_cpu_ms": round(1000 * route[1], 1),
+                    "dashboard_store_page_ms": round(1000 * page[0], 1),
+                    "pairs_counted": stats[0][2].pairs,
                 }
             )
             print(rows[-1], flush=True)
+        if partial is not None:
+            partial({"store_stats": rows})  # each size's rows on disk as soon as measured (the 1M store is slow)
     server.should_exit = True
-    server.thread.join(timeout=30)
+    thread.join(timeout=30)
     return {"store_stats": rows}
 
 
-def serve_in_thread(work: Path, port: int) -> Any:
+SEED_SHARDS = 10  # distinct synthetic shard files; larger stores repeat them with new pair ids
+
+
+def pa_table_of(store: Any, rel: str) -> Any:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pipeline import objstore
+
+    return pq.read_table(pa.BufferReader(objstore.read_bytes(store.location(rel))))
+
+
+def repeated_store(path: Path, rows: int, tables: list[Any], shard_rows: int = 1000) -> Any:
+    """A store of ``rows`` pairs in shards of ``shard_rows``: the seed shards in turn, each row's pair id (and
+    source and target frame) made unique, written with the store's own writer."""
+    import pyarrow as pa
+
+    from workers.store import open_store
+
+    store = open_store(str(path), create=True)
+    store.claim_epoch(0, "t-synth", "synthetic", "bench")
+    for shard in range(-(-rows // shard_rows)):
+        table = tables[shard % len(tables)].slice(0, min(shard_rows, rows - shard * shard_rows))
+        frames = pa.array(np.arange(shard * shard_rows, shard * shard_rows + len(table), dtype=np.int32))
+        ids = pa.array([f"{shard // 100:02d}/{f:06d}-{f + 1:06d}" for f in frames.to_pylist()])
+        for name, column in (("pair_id", ids), ("source", frames), ("target", pa.compute.add(frames, 1))):
+            i = table.schema.get_field_index(name)
+            table = table.set_column(i, table.schema.field(i), column.cast(table.schema.field(i).type))
+        store.write_shard(table, 0, "t-synth", shard, 0, "bench")
+    store.write_manifest(0, shards_planned=-(-rows // shard_rows))
+    return store
+
+
+def serve_in_thread(work: Path, port: int) -> tuple[Any, threading.Thread]:
     """The REST service on 127.0.0.1:``port`` over the stores under ``work/stores`` (a real uvicorn server)."""
     import uvicorn
 
@@ -619,18 +654,31 @@ def serve_in_thread(work: Path, port: int) -> Any:
 
     settings = Settings(data_roots=(work,), store_roots=(work / "stores",), job_db=work / "jobs.duckdb", no_auth=True)
     server = uvicorn.Server(uvicorn.Config(create_app(settings), port=port, log_level="warning"))
-    server.thread = threading.Thread(target=server.run, daemon=True)
-    server.thread.start()
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
     while not server.started:
         time.sleep(0.05)
-    return server
+    return server, thread
 
 
-def timed_get(port: int, path: str) -> float:
-    start = time.perf_counter()
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=120) as response:
-        response.read()
-    return 1000 * (time.perf_counter() - start)
+def cost(call: Any, *args: Any) -> tuple[float, float, Any]:
+    """(wall seconds, this process's CPU seconds over all its threads, result) of ``call(*args)``: the CPU time
+    is what a machine shared with other jobs does not inflate much."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = call(*args)
+    return time.perf_counter() - wall, time.process_time() - cpu, result
+
+
+def connect_and_query(store: Any) -> None:
+    con = store.connect()
+    con.execute("SELECT status, count(*) FROM pairs GROUP BY ALL").fetchall()
+    con.close()
+
+
+def http_get(port: int, *paths: str) -> None:
+    for path in paths:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=300) as response:
+            response.read()
 
 
 # ---- main --------------------------------------------------------------------------------------------------------
@@ -662,7 +710,10 @@ def main() -> int:
     settings = {k: v for k, v in vars(args).items() if not k.startswith("child") and k not in ("address", "serve")}
     result = ResultFile.start(f"bench_scale_{args.part}", settings)
     parts = {"jobs": part_jobs, "plan": part_plan, "cache": part_cache, "store": part_store}
-    figures = parts[args.part](args)
+    if args.part == "store":
+        figures = part_store(args, lambda done: result.write(done, args.json))
+    else:
+        figures = parts[args.part](args)
     for name, table in figures.items():
         print(f"\n{name}")
         for row in table:
