@@ -14,6 +14,7 @@ from service.cli_common import (
     bad_input,
     folder_reader_options,
     open_archive_option,
+    refused_as,
     select_sequences,
 )
 
@@ -124,10 +125,8 @@ def prune(
     a job needs them again)."""
     from pipeline.scan_cache import ScanCacheError, prune_cache
 
-    try:
+    with refused_as("--cache-root", ScanCacheError):
         result = prune_cache(cache_root, int(max_gb * 1e9))
-    except ScanCacheError as error:
-        raise typer.BadParameter(str(error), param_hint="--cache-root") from None
     typer.echo(
         f"{cache_root}: {result.removed} entries removed ({result.bytes_removed / 1e9:.2f} GB), "
         f"{result.bytes_left / 1e9:.2f} GB left"

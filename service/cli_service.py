@@ -261,12 +261,10 @@ def store_compact(
     from workers.compaction import compact_epoch, remove_retired
     from workers.store import StoreError, open_store
 
-    try:
+    with refused_as("STORE/--epoch", StoreError):
         label_store = open_store(objstore.normalize(store))
         result = compact_epoch(label_store, epoch, max_file_bytes=int(max_file_mb * 2**20))
         removed = remove_retired(label_store, epoch, grace_s)
-    except StoreError as error:
-        raise typer.BadParameter(str(error), param_hint="STORE/--epoch") from None
     typer.echo(
         f"store {store}, epoch {epoch}: {result.files_before} files -> {result.files_after} "
         f"({result.rows} rows, {result.bytes_after / 1e6:.1f} MB) in {result.seconds:.1f} s; "
