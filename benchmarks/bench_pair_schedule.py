@@ -99,6 +99,7 @@ class OneDrive:
     has_splits = False
     train_start_every = 11
     train_max_distance_m = None
+    train_intervals_count_scans = False
 
     def __init__(self, index: Any) -> None:
         self.root, self._index = "memory", index
