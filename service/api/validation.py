@@ -120,6 +120,7 @@ def _check_archive(spec: JobSpec, root: Path | str) -> None:
     from pipeline.archives import ArchiveError, open_archive
     from pipeline.pairs import PairSelectionError, check_listed_pairs
     from schemas.scan import ScanPair
+    from workers.shards import select_pairs
 
     try:
         archive = open_archive(spec.dataset, root, **spec.archive_options.given())
@@ -136,6 +137,11 @@ def _check_archive(spec: JobSpec, root: Path | str) -> None:
                 raise SpecError("pairs.sequences", f"unknown sequences {missing}; the archive has {sorted(known)}")
         elif not archive.sequences(spec.pairs.split):
             raise SpecError("pairs.split", f"the archive has no sequences of split {spec.pairs.split!r}")
+        if not spec.pairs.listed:  # a selection that plans no pair is the request's fault, not a failed job
+            try:
+                select_pairs(spec, archive)
+            except PairSelectionError as error:
+                raise SpecError("pairs", public_message(str(error), root, spec.archive_root)) from None
         if spec.dataset == "folder":  # read the pose files now: a bad one is the request's fault
             field = "archive_options.poses" if spec.archive_options.poses else "archive_root"
             try:
@@ -150,7 +156,7 @@ def _check_archive(spec: JobSpec, root: Path | str) -> None:
     except ValueError as error:  # an unknown split name
         if isinstance(error, SpecError):
             raise
-        raise SpecError("pairs.split", str(error)) from None
+        raise SpecError("pairs.split", public_message(str(error), root, spec.archive_root)) from None
 
 
 def spec_error_response(_: Request, error: Exception) -> JSONResponse:

@@ -6,6 +6,7 @@ test_service_e2e.py. Jobs run in the app's runner threads exactly as in producti
 
 from __future__ import annotations
 
+import shutil
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -294,6 +295,27 @@ def test_a_body_that_is_not_utf8_is_a_documented_400(client: TestClient) -> None
     response = client.post("/jobs", content=b'{"store": "\xff"}', headers={"content-type": "application/json"})
     assert response.status_code == 400
     assert "400" in client.get("/openapi.json").json()["paths"]["/jobs"]["post"]["responses"]
+
+
+def test_a_selection_without_pairs_is_422_naming_what_was_searched(
+    client: TestClient, roots: dict[str, Path], koide_folder: Path
+) -> None:
+    folder = roots["data2"] / "koide"  # two frames 0.5 m apart: no pair 5-50 m apart
+    folder.mkdir()
+    for file in koide_folder.iterdir():
+        shutil.copy(file, folder / file.name)
+    body = job_body(
+        dataset="folder", archive_root="koide", pairs={"protocol": "eval", "sampler": "dense", "split": None}
+    )
+    refused = client.post("/jobs", json=body)
+    assert refused.status_code == 422, refused.text
+    [error] = refused.json()["detail"]
+    assert error["loc"] == ["body", "pairs"] and "no pairs in koide" in error["msg"], error
+    assert str(roots["data2"]) not in refused.text  # the caller's value, not the server's path
+    refused = client.post("/jobs", json=body | {"pairs": {"split": "train"}})  # folders have no splits
+    assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "pairs", "split"]
+    assert "folder archive koide has no splits" in refused.text and str(roots["data2"]) not in refused.text
+    assert client.get("/jobs").json()["jobs"] == []
 
 
 def test_the_caesar_labeler_needs_a_segmenter_in_the_schema_too(client: TestClient) -> None:
