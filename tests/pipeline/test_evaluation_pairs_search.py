@@ -1,4 +1,4 @@
-"""The evaluation protocol's windowed search gives exactly the pairs of the full scan it replaces."""
+"""The dense evaluation sampler's windowed search gives exactly the pairs of the full scan it replaces."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.metrics import DISTANCE_BINS
-from pipeline.pairs import evaluation_pairs, with_ground_truth
+from pipeline.pairs import dense_evaluation_pairs, with_ground_truth
 from schemas.scan import ScanPair, SequenceIndex
 
 
@@ -44,6 +44,6 @@ def wandering(n: int, seed: int) -> SequenceIndex:
 def test_windowed_search_equals_the_full_scan(seed: int) -> None:
     index = wandering(700, seed)
     expected = full_scan_pairs(index, seed=seed)
-    got = evaluation_pairs(index, seed=seed)
+    got = dense_evaluation_pairs(index, seed=seed)
     assert len(expected) > 50
     assert [(p.source, p.target, p.distance_m) for p in got] == [(p.source, p.target, p.distance_m) for p in expected]
