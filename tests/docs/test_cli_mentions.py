@@ -50,24 +50,36 @@ def problems_of(line: str, root: Any) -> list[str]:
     except ValueError:
         words = line.split()
     command, path, rest = root, ["caesar"], words[1:]
-    while rest and hasattr(command, "commands") and not rest[0].startswith("-"):
+    if rest and rest[0].endswith(":"):  # a line the CLI prints (`caesar pairs: Invalid value ...`), not a command
+        return []
+    while rest and hasattr(command, "commands"):
         word = rest[0]
+        if word.startswith("-"):
+            if word not in _options_of(command):
+                break
+            rest = rest[1:]  # a group's own option before its command (`caesar --debug pairs ...`)
+            continue
         if word.isupper() or word in ("...", "COMMAND"):  # a placeholder (`caesar COMMAND --help`)
             return []
         if word not in command.commands:
             known = ", ".join(sorted(command.commands))
             return [f"{line!r}: `{' '.join(path)}` has no command {word!r} (has: {known})"]
         command, path, rest = command.commands[word], [*path, word], rest[1:]
-    options = {"--help"}
-    for param in command.params:
-        options.update(getattr(param, "opts", []))
-        options.update(getattr(param, "secondary_opts", []))
+    options = _options_of(command)
     out = []
     for word in rest:
         option = word.strip("[]()").split("=", 1)[0]
         if re.fullmatch(r"--?[A-Za-z][\w-]*", option) and option not in options:
             out.append(f"{line!r}: `{' '.join(path)}` has no option {option}")
     return out
+
+
+def _options_of(command: Any) -> set[str]:
+    options = {"--help"}
+    for param in command.params:
+        options.update(getattr(param, "opts", []))
+        options.update(getattr(param, "secondary_opts", []))
+    return options
 
 
 def test_the_checker_finds_an_unknown_command_and_option() -> None:
@@ -83,6 +95,10 @@ def test_the_checker_finds_an_unknown_command_and_option() -> None:
     assert "has no command 'frobnicate'" in found[0]
     assert "`caesar store stats` has no option --bogus" in found[1]
     assert "`caesar label` has no option --no-such-option" in found[2]
+    tree = _command_tree()
+    assert problems_of("caesar --debug pairs --dataset folder --root x", tree) == []  # the root's own option
+    assert "`caesar pairs` has no option --bogus" in problems_of("caesar --debug pairs --bogus", tree)[0]
+    assert problems_of("caesar pairs: Invalid value for --root: no such folder", tree) == []  # printed output
 
 
 @pytest.mark.parametrize("page", pages(), ids=lambda page: str(page.relative_to(REPO_ROOT)))
