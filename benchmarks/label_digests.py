@@ -181,24 +181,30 @@ def main() -> None:
     digests: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as folder:
         tmp = Path(folder)
-        kitti = synthetic_root(tmp, "kitti", 40)
-        nuscenes = synthetic_root(tmp, "nuscenes", 60)
-        base = {"root": str(kitti), "layout": "kitti", "pairs": args.pairs, "i_max": 5, "cache": str(tmp / "cache")}
-        settings: dict[str, tuple[dict[str, Any], str, dict[str, Any], int]] = {
-            f"I<=5 {name}": (base, labeler, options, 2) for name, (labeler, options) in rows().items()
+        frames = {"kitti": 40, "nuscenes": 60}
+        roots: dict[str, str] = {}
+
+        def common(layout: str, **overrides: Any) -> dict[str, Any]:
+            """The settings of an archive of ``layout``, generated on first use (only what the wanted settings read)."""
+            if layout not in roots:
+                roots[layout] = str(synthetic_root(tmp, layout, frames[layout]))
+            base = {"root": roots[layout], "layout": layout, "pairs": args.pairs, "i_max": 5}
+            return base | {"cache": str(tmp / "cache")} | overrides
+
+        settings: dict[str, tuple[str, dict[str, Any], str, dict[str, Any], int]] = {
+            f"I<=5 {name}": ("kitti", {}, labeler, options, 2) for name, (labeler, options) in rows().items()
         }
         for name in ("CAESAR", "EYOC-style"):
             labeler, options = rows()[name]
-            settings[f"I<=30 {name}"] = (base | {"i_max": 30}, labeler, options, 2)
-            settings[f"nuScenes I<=2 {name}"] = (base | {"root": str(nuscenes), "layout": "nuscenes", "i_max": 2},
-                                                 labeler, options, 2)  # fmt: skip
-        settings["batch of 8 CAESAR"] = (base | {"pairs": 8}, "caesar", {}, 8)
-        for name, (common, labeler, options, batch) in settings.items():
+            settings[f"I<=30 {name}"] = ("kitti", {"i_max": 30}, labeler, options, 2)
+            settings[f"nuScenes I<=2 {name}"] = ("nuscenes", {"i_max": 2}, labeler, options, 2)
+        settings["batch of 8 CAESAR"] = ("kitti", {"pairs": 8}, "caesar", {}, 8)
+        for name, (layout, overrides, labeler, options, batch) in settings.items():
             if wanted(name):
-                digests[name] = label_setting(common, labeler, options, batch)
+                digests[name] = label_setting(common(layout, **overrides), labeler, options, batch)
                 print(f"{name:<40} {digests[name]}", flush=True)
         if wanted("DCRM reselection"):
-            digests["DCRM reselection"] = reselection_digest(base)
+            digests["DCRM reselection"] = reselection_digest(common("kitti"))
         if wanted("real SemanticKITTI"):
             digests["real SemanticKITTI vs moved copy"] = real_scan_digest(tmp)
         if wanted("label-pair"):
