@@ -474,7 +474,7 @@ def test_sc2_registers_fpfh_on_the_real_hdl32e_pair(koide_pair):
 def test_the_evaluator_runs_the_sc2_estimator(koide_folder):
     archive = open_archive("folder", koide_folder)
     config = EvalConfig(estimator="sc2")
-    report = run_evaluation(archive, [with_ground_truth(archive.index("koide_pair"), 0, 1)], config, progress=False)
+    report = run_evaluation(archive, [with_ground_truth(archive.index("koide"), 0, 1)], config, progress=False)
     (row,) = report.pairs
     assert report.n_errors == 0 and row.error is None
     assert row.success and row.rre_deg < 2.5 and row.rte_m < 0.3, row
