@@ -12,9 +12,11 @@ difference. Settings, at sizes that run every labeler and ablation path in a few
 - the real SemanticKITTI scan against a moved copy of it (yaw 10 deg, 2 m), F_sem from a seeded random UNet;
 - ``caesar label-pair``'s output (without its seconds column) on the real HDL-32E and Argoverse 2 pairs.
 
-The teacher is the small seeded random init; F_sem is the oracle on the synthetic scans.
+The teacher is the small seeded random init; F_sem is the oracle on the synthetic scans. ``label_digests.json``
+beside this script holds the digests of the labels as the labelers give them now.
 
-    .venv/bin/python benchmarks/label_digests.py --out digests.json [--check before.json]
+    .venv/bin/python benchmarks/label_digests.py [--out digests.json] [--check benchmarks/label_digests.json]
+        [--only "I<=5 CAESAR,label-pair"]
 """
 
 from __future__ import annotations
@@ -215,13 +217,16 @@ def main() -> None:
         Path(args.out).write_text(json.dumps(digests, indent=1) + "\n")
     if args.check:
         before = json.loads(Path(args.check).read_text())
-        differ = [name for name in digests if before.get(name) != digests[name]]
+        differ = [name for name in digests if name in before and before[name] != digests[name]]
         missing = [name for name in before if name not in digests and wanted(name)]
         for name in differ:
             print(f"DIFFERS: {name}")
         for name in missing:
             print(f"MISSING: {name}")
-        print(f"{len(digests) - len(differ)} of {len(digests)} digests identical to {args.check}")
+        for name in (name for name in digests if name not in before):
+            print(f"NEW (not in {args.check}): {name}")
+        checked = len([name for name in digests if name in before])
+        print(f"{checked - len(differ)} of {checked} digests identical to {args.check}")
         if differ or missing:
             sys.exit(1)
 
