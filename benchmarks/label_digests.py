@@ -13,7 +13,8 @@ difference. Settings, at sizes that run every labeler and ablation path in a few
 - ``caesar label-pair``'s output (without its seconds column) on the real HDL-32E and Argoverse 2 pairs.
 
 The teacher is the small seeded random init; F_sem is the oracle on the synthetic scans. ``label_digests.json``
-beside this script holds the digests of the labels as the labelers give them now.
+beside this script holds the digests of the labels as the labelers give them now, less CAESAR on the nuScenes
+pairs, whose labels vary from run to run (so its digest is reported, never compared).
 
     .venv/bin/python benchmarks/label_digests.py [--out digests.json] [--check benchmarks/label_digests.json]
         [--only "I<=5 CAESAR,label-pair"]
