@@ -11,8 +11,9 @@ Errors, the same for every backend:
 - ``FileNotFoundError``: no such object or folder (the message names the URI);
 - ``ObjectIOError`` (a ValueError): a deterministic refusal: no such bucket, access denied, an invalid name;
 - ``ObjectStoreUnavailableError``: a transient failure (connection refused, timeout, throttling, 5xx) that
-  outlasted ``attempts()`` tries with exponential backoff. It is neither an OSError nor a ValueError, so code
-  that turns bad input into failed rows lets it through, and the job driver retries the whole shard.
+  lasted through ``deadline_s()`` seconds of retries with exponential backoff and jitter. It is neither an
+  OSError nor a ValueError, so code that turns bad input into failed rows lets it through, and the job driver
+  retries the whole shard.
 """
 
 from __future__ import annotations
@@ -31,9 +32,9 @@ import pyarrow.fs as pafs
 T = TypeVar("T")
 
 REMOTE_SCHEMES = ("s3", "gs")
-ATTEMPTS_ENV = "CAESAR_OBJECT_IO_ATTEMPTS"  # tries of one request on transient errors (default DEFAULT_ATTEMPTS)
-DEFAULT_ATTEMPTS = 8
-BACKOFF_BASE_S = 0.2  # first wait, doubled per try up to BACKOFF_MAX_S (0.2 + 0.4 + ... ~ 16 s over 8 tries)
+DEADLINE_ENV = "CAESAR_OBJECT_IO_DEADLINE_S"  # seconds one request is retried on transient errors
+DEFAULT_DEADLINE_S = 30.0
+BACKOFF_BASE_S = 0.2  # first wait, doubled per retry up to BACKOFF_MAX_S, each scaled by a random 0.5-1
 BACKOFF_MAX_S = 5.0
 _THROTTLE_CODES = frozenset({"SlowDown", "Throttling", "ThrottlingException", "RequestTimeout", "InternalError"})
 _FILESYSTEMS: dict[tuple[str, str], Any] = {}  # (scheme, AWS_ENDPOINT_URL) -> fsspec filesystem, per process
@@ -87,10 +88,21 @@ def parent(uri: str | Path) -> str:
     return f"{scheme}://{PurePosixPath(rest).parent}"
 
 
-def attempts() -> int:
-    """Tries per request on transient errors (``CAESAR_OBJECT_IO_ATTEMPTS``, default 8)."""
-    raw = os.environ.get(ATTEMPTS_ENV, "")
-    return max(1, int(raw)) if raw.isdigit() else DEFAULT_ATTEMPTS
+def deadline_s() -> float:
+    """Seconds a request is retried on transient errors (``CAESAR_OBJECT_IO_DEADLINE_S``, default 30; 0: one try).
+
+    A deadline in time rather than a count of tries: a loaded machine whose tries take longer gets as long."""
+    raw = os.environ.get(DEADLINE_ENV, "").strip()
+    try:
+        return max(0.0, float(raw)) if raw else DEFAULT_DEADLINE_S
+    except ValueError:
+        raise ObjectIOError(f"{DEADLINE_ENV}={raw!r}: not a number of seconds") from None
+
+
+def backoff_s(retry: int, base_s: float, max_s: float) -> float:
+    """The wait before retry number ``retry`` (1, 2, ...): ``base_s`` doubled per retry, capped at ``max_s``, times
+    a random factor in [0.5, 1] (jitter: processes that failed together do not retry in lockstep)."""
+    return min(max_s, base_s * 2 ** min(retry - 1, 30)) * random.uniform(0.5, 1.0)
 
 
 # ---- reading -------------------------------------------------------------------------------------------------
@@ -232,26 +244,29 @@ def arrow_filesystem(uri: str | Path) -> tuple[pafs.FileSystem, str]:
 
 
 def retry(uri: str, what: str, call: Callable[[], T]) -> T:
-    """``call()``, retried with exponential backoff (and jitter) while it fails transiently.
+    """``call()``, retried with exponential backoff (and jitter) while it fails transiently, until ``deadline_s()``
+    seconds have passed since the first try (the last wait ends at the deadline, so one more try is made there).
 
     Other failures are raised at once as FileNotFoundError, FileExistsError or ObjectIOError naming ``uri``.
     """
-    tries = attempts()
+    deadline = deadline_s()
     start = time.monotonic()
-    for attempt in range(tries):
+    tries = 0
+    while True:
+        tries += 1
         try:
             return call()
         except Exception as error:
             if not _transient(error):
                 raise _deterministic(uri, what, error) from None
-            if attempt == tries - 1:
+            left = start + deadline - time.monotonic()
+            if left <= 0:
                 waited = time.monotonic() - start
                 raise ObjectStoreUnavailableError(
-                    f"{uri}: {what} failed {tries} times over {waited:.1f} s: {_cause(error)}"
+                    f"{uri}: {what} failed {tries} times over {waited:.1f} s (retry deadline {deadline:g} s, "
+                    f"{DEADLINE_ENV}): {_cause(error)}"
                 ) from None
-            delay = min(BACKOFF_MAX_S, BACKOFF_BASE_S * 2**attempt)
-            time.sleep(delay * random.uniform(0.5, 1.0))
-    raise AssertionError("unreachable")
+            time.sleep(min(left, backoff_s(tries, BACKOFF_BASE_S, BACKOFF_MAX_S)))
 
 
 def _transient(error: BaseException) -> bool:
@@ -334,8 +349,9 @@ __all__ = [
     "ObjectIOError",
     "ObjectStoreUnavailableError",
     "arrow_filesystem",
-    "attempts",
+    "backoff_s",
     "create",
+    "deadline_s",
     "delete",
     "exists",
     "is_dir",

@@ -156,7 +156,16 @@ class JobSpec(BaseModel):
     )
     epoch: int = Field(0, ge=0, le=100_000)
     shard_size: int = Field(8, ge=1, le=10_000, description="pairs per shard (one Ray task)")
-    max_retries: int = Field(3, ge=0, le=20, description="retries of a shard after a transient failure")
+    max_retries: int = Field(
+        3, ge=0, le=20, description="retries of a shard after a transient failure made however fast they fail"
+    )
+    retry_deadline_s: float = Field(
+        120.0,
+        ge=0.0,
+        le=86_400.0,
+        description="seconds a shard (and publishing) keeps being retried after its first transient failure, with "
+        "exponential backoff and jitter; it gives up once this has passed and max_retries retries were made",
+    )
     device: str = Field(
         "cpu", pattern=r"^(cpu|cuda(:[0-9]+)?)$", description="torch device of the labeler actors ('cpu', 'cuda:0')"
     )
@@ -181,6 +190,8 @@ class JobSpec(BaseModel):
         # fields at their defaults that older specs did not have are left out: such a spec hashes as it did
         if not self.archive_options.given():
             del fields["archive_options"]
+        if fields["retry_deadline_s"] == JobSpec.model_fields["retry_deadline_s"].default:
+            del fields["retry_deadline_s"]
         for name in ("listed", "stride"):
             if not fields["pairs"][name]:
                 del fields["pairs"][name]

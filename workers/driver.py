@@ -8,8 +8,10 @@
    plan (a second job with another teacher is refused);
 3. resume: shards with a commit record are done (from any earlier run of the job) and are not relabeled;
 4. label: a fixed pool of actors, at most ``IN_FLIGHT_PER_ACTOR`` shards queued per actor (backpressure);
-   a lost actor / node / worker is replaced and its shards retried with exponential backoff, up to
-   ``spec.max_retries`` times each; a per-pair failure is already a failed row and needs nothing here;
+   a lost actor / node / worker is replaced and its shards retried with exponential backoff and jitter until
+   ``spec.retry_deadline_s`` has passed since a shard's first failure (and at least ``spec.max_retries`` times): a
+   deadline in time, so a loaded machine whose retries fail slowly does not give up sooner than a quick one; a
+   per-pair failure is already a failed row and needs nothing here;
 5. publish: when every shard is committed or failed, write the epoch manifest (and drop unlisted files); an
    object store unreachable through its per-request retries is retried here like a shard, so an outage of
    seconds at the end of a job does not fail a job whose shards are all committed.
@@ -35,7 +37,7 @@ from typing import Any
 
 from pipeline.archives import Archive, open_archive
 from pipeline.labeler.base import labeler_config
-from pipeline.objstore import ObjectStoreUnavailableError
+from pipeline.objstore import ObjectStoreUnavailableError, backoff_s
 from pipeline.scan_cache import CacheCounters, check_writable
 from schemas.jobs import JobProgress, JobSpec, JobState, ShardCounts
 from schemas.label_store import CommitRecord
@@ -46,8 +48,9 @@ from workers.store import LabelStore, open_store
 log = logging.getLogger(__name__)
 
 IN_FLIGHT_PER_ACTOR = 2  # shards queued on one actor: one running, one ready to start
-BACKOFF_BASE_S = 0.5  # first retry of a shard after this long, then doubling
+BACKOFF_BASE_S = 0.5  # first retry of a shard after about this long, then doubling (with jitter)
 BACKOFF_MAX_S = 30.0
+REPLACEMENTS_PER_SLOT = 8  # actor replacements per pool slot (beyond max_retries) before the job fails
 ACTOR_START_TIMEOUT_S = 600.0  # no actor ready for this long (nothing schedulable) fails the job
 POLL_S = 0.5  # how often the driver checks cancellation while waiting
 MAX_ERROR_CHARS = 2000
@@ -159,6 +162,7 @@ class _JobRun:
         # running sums over ``committed`` and ``failed``, so a progress update costs the same at any job size
         self.rows_done = self.rows_failed = self.pairs_lost = 0
         self.retries: dict[int, int] = {}
+        self.first_failure: dict[int, float] = {}  # shard -> monotonic time of its first transient failure
         self.next_attempt: dict[int, int] = {}
         self.queue: deque[int] = deque()
         self.waiting: dict[int, float] = {}  # shard -> monotonic time its retry may start
@@ -266,11 +270,13 @@ class _JobRun:
         self.emit()
 
     def publish(self, store: LabelStore, plan: JobPlan) -> None:
-        """Write the manifest, drop unlisted files, count the rows below the confidence bar; retried with the shards'
-        backoff (up to ``spec.max_retries`` times) while the object store stays unavailable through its own
-        per-request retries. Every step is idempotent."""
+        """Write the manifest, drop unlisted files, count the rows below the confidence bar; retried like a shard
+        (until ``spec.retry_deadline_s`` and ``spec.max_retries`` are both used up) while the object store stays
+        unavailable through its own per-request retries. Every step is idempotent."""
         spec = self.spec
-        for retries in range(spec.max_retries + 1):
+        first_failure: float | None = None
+        retries = 0
+        while True:
             try:
                 manifest = store.write_manifest(spec.epoch, len(plan.shards), self.failed, spec.model_dump(mode="json"))
                 if manifest.complete:
@@ -279,11 +285,19 @@ class _JobRun:
                     self.below_confidence = pairs_below_confidence(store, spec.epoch, spec.min_confidence)
                 return
             except ObjectStoreUnavailableError as error:
-                if retries == spec.max_retries:
+                first_failure = first_failure or time.monotonic()
+                if self.out_of_retries(retries, first_failure):
                     raise
-                delay = _backoff_s(retries + 1)
-                log.warning("job %s: publishing retry %d in %.1f s (%s)", self.job_id, retries + 1, delay, error)
+                retries += 1
+                delay = backoff_s(retries, BACKOFF_BASE_S, BACKOFF_MAX_S)
+                log.warning("job %s: publishing retry %d in %.1f s (%s)", self.job_id, retries, delay, error)
                 time.sleep(delay)
+
+    def out_of_retries(self, retries: int, first_failure: float) -> bool:
+        """Whether a shard or the publish step that failed ``retries`` times already gives up: both its retry
+        deadline (from its first failure) and its ``max_retries`` are used up."""
+        elapsed = time.monotonic() - first_failure
+        return retries >= self.spec.max_retries and elapsed >= self.spec.retry_deadline_s
 
     # the actor pool
 
@@ -324,7 +338,7 @@ class _JobRun:
         if slot.generation != generation:
             return  # replaced already
         self.report.replaced_actors += 1
-        limit = len(self.slots) * (self.spec.max_retries + 1) + len(self.slots)
+        limit = len(self.slots) * (self.spec.max_retries + REPLACEMENTS_PER_SLOT)
         if self.report.replaced_actors > limit:
             raise _FatalJobError(f"labeler actors keep dying ({self.report.replaced_actors} replaced): {reason}")
         log.warning("job %s: replacing labeler actor %s: %s", self.job_id, slot.name, _short(reason, 300))
@@ -412,13 +426,16 @@ class _JobRun:
             self.fail(call.shard, _short(reason, 500))
             self.emit()
             return
-        retries = self.retries.get(call.shard, 0) + 1
-        self.retries[call.shard] = retries
-        if retries > self.spec.max_retries:
-            self.fail(call.shard, _short(f"gave up after {retries} attempts: {reason}", 500))
+        first_failure = self.first_failure.setdefault(call.shard, time.monotonic())
+        retries = self.retries.get(call.shard, 0)
+        if self.out_of_retries(retries, first_failure):
+            elapsed = time.monotonic() - first_failure
+            self.fail(call.shard, _short(f"gave up after {retries + 1} attempts over {elapsed:.0f} s: {reason}", 500))
             self.emit()
             return
-        delay = _backoff_s(retries)
+        retries += 1
+        self.retries[call.shard] = retries
+        delay = backoff_s(retries, BACKOFF_BASE_S, BACKOFF_MAX_S)
         log.warning("job %s: shard %d retry %d in %.1f s (%s)", self.job_id, call.shard, retries, delay, reason[:200])
         self.waiting[call.shard] = time.monotonic() + delay
 
@@ -513,11 +530,6 @@ def _classify(error: Exception) -> str:
     if isinstance(error, rx.ObjectLostError | rx.ObjectStoreFullError | rx.OutOfDiskError | rx.RaySystemError):
         return "transient"
     return "deterministic"
-
-
-def _backoff_s(retry: int) -> float:
-    """The wait before retry number ``retry`` (1, 2, ...) of a shard or of publishing: doubling, capped."""
-    return min(BACKOFF_MAX_S, BACKOFF_BASE_S * 2 ** (retry - 1))
 
 
 def _short(text: str, limit: int = MAX_ERROR_CHARS) -> str:

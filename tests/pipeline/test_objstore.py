@@ -79,18 +79,50 @@ def test_a_missing_bucket_is_named(s3_endpoint: str) -> None:
         objstore.write_bytes("s3://no-such-bucket-here/k", b"x")
 
 
-@pytest.fixture
-def fast_retries(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv(objstore.ATTEMPTS_ENV, "3")
-
-
-def test_an_unreachable_endpoint_fails_after_the_retries(monkeypatch: pytest.MonkeyPatch, fast_retries: None) -> None:
+def test_an_unreachable_endpoint_fails_at_the_retry_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(objstore.DEADLINE_ENV, "1.5")
     monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{s3_server.free_port()}")  # nothing listens
     start = time.monotonic()
-    with pytest.raises(objstore.ObjectStoreUnavailableError, match=r"s3://b/k: read failed 3 times over .* s"):
+    with pytest.raises(objstore.ObjectStoreUnavailableError, match=r"s3://b/k: read failed \d+ times over") as caught:
         objstore.read_bytes("s3://b/k")
-    assert time.monotonic() - start >= 0.2  # backed off between the tries
+    assert time.monotonic() - start >= 1.5  # retried until the deadline, not for a count of tries
+    assert "retry deadline 1.5 s" in str(caught.value) and objstore.DEADLINE_ENV in str(caught.value)
+    assert int(str(caught.value).split(" failed ")[1].split()[0]) >= 3  # backed off and tried again in between
     assert not isinstance(objstore.ObjectStoreUnavailableError("x"), OSError | ValueError)
+
+
+def test_a_zero_deadline_tries_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(objstore.DEADLINE_ENV, "0")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{s3_server.free_port()}")
+    with pytest.raises(objstore.ObjectStoreUnavailableError, match=r"read failed 1 times"):
+        objstore.read_bytes("s3://b/k")
+    monkeypatch.setenv(objstore.DEADLINE_ENV, "soon")
+    with pytest.raises(objstore.ObjectIOError, match=f"{objstore.DEADLINE_ENV}='soon': not a number of seconds"):
+        objstore.read_bytes("s3://b/k")
+
+
+def test_slow_failing_tries_still_get_the_whole_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tries that each take long (a loaded machine) are retried for as long as quick ones: the budget is time."""
+    monkeypatch.setenv(objstore.DEADLINE_ENV, "5")  # 4 tries of 0.6 s and 3 backoffs (at most 1.4 s) fit
+    calls: list[float] = []
+
+    def slow_refusal() -> bytes:
+        calls.append(time.monotonic())
+        time.sleep(0.6)
+        if len(calls) < 4:
+            raise ConnectionRefusedError("endpoint away")
+        return b"back"
+
+    assert objstore.retry("s3://b/k", "read", slow_refusal) == b"back"  # a count of 3 tries would have given up
+    assert len(calls) == 4
+
+
+def test_backoff_doubles_with_jitter() -> None:
+    waits = [[objstore.backoff_s(n, 0.2, 5.0) for n in range(1, 8)] for _ in range(50)]
+    for n, column in enumerate(zip(*waits, strict=True), start=1):
+        bound = min(5.0, 0.2 * 2 ** (n - 1))
+        assert all(bound / 2 <= w <= bound for w in column)
+        assert len(set(column)) > 1  # jittered, not lockstep
 
 
 def test_an_endpoint_that_comes_back_is_retried_through(monkeypatch: pytest.MonkeyPatch, s3_bucket: str) -> None:
@@ -152,9 +184,10 @@ def test_arrow_filesystem_reads_what_objstore_wrote(root: str) -> None:
     [(503, "SlowDown", True), (500, "InternalError", True), (429, "TooManyRequests", True), (400, "BadDigest", False)],
 )
 def test_throttling_and_5xx_are_retried_other_errors_are_not(
-    status: int, code: str, transient: bool, fast_retries: None
+    status: int, code: str, transient: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The errors as s3fs raises them: botocore's ClientError translated to an OSError that keeps it as cause."""
+    monkeypatch.setenv(objstore.DEADLINE_ENV, "0.5")
     from botocore.exceptions import ClientError
     from s3fs.errors import translate_boto_error
 
@@ -168,4 +201,4 @@ def test_throttling_and_5xx_are_retried_other_errors_are_not(
     expected = objstore.ObjectStoreUnavailableError if transient else objstore.ObjectIOError
     with pytest.raises(expected, match="s3://b/k: read"):
         objstore.retry("s3://b/k", "read", failing)
-    assert len(calls) == (3 if transient else 1)
+    assert len(calls) > 1 if transient else len(calls) == 1

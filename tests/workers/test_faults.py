@@ -96,8 +96,9 @@ def s3_proxy(s3_endpoint: str) -> Iterator[s3_server.EndpointProxy]:
 @pytest.fixture(scope="module")
 def harness(tmp_path_factory: pytest.TempPathFactory, s3_proxy: s3_server.EndpointProxy) -> Iterator[Harness]:
     log_path = tmp_path_factory.mktemp("fault_harness") / "harness.log"
-    # few tries per request, so that an outage of seconds outlasts them and the driver retries whole shards
-    env = os.environ | {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{s3_proxy.port}", objstore.ATTEMPTS_ENV: "3"}
+    # a short retry deadline per request, so that an outage of seconds outlasts it and the driver retries whole
+    # shards (under their own deadline in time)
+    env = os.environ | {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{s3_proxy.port}", objstore.DEADLINE_ENV: "1"}
     h = Harness(log_path, env)
     if not h.ready.get("ready"):
         h.close()
@@ -209,7 +210,10 @@ class Outage(threading.Thread):
 def test_the_s3_endpoint_going_away_mid_job_and_coming_back(
     harness: Harness, bucket_archive: str, s3_proxy: s3_server.EndpointProxy
 ) -> None:
-    spec = bucket_spec(bucket_archive, bucket_archive.replace("/lidar/kitti", "/labels/outage"), max_retries=8)
+    # the shards' retries end at a deadline in time, not after a count of retries: however slowly a loaded machine
+    # fails each retry, a shard keeps being retried until well past the outage
+    store = bucket_archive.replace("/lidar/kitti", "/labels/outage")
+    spec = bucket_spec(bucket_archive, store, max_retries=0, retry_deadline_s=120.0)
     outage = Outage(spec, s3_proxy, seconds=4.0)
     answer = harness.run("none", spec, "job-s3-outage")
     check_exactly_once_and_no_relabel(spec, answer | {"before": outage.result()})
@@ -219,14 +223,16 @@ def test_the_s3_endpoint_going_away_mid_job_and_coming_back(
 def test_an_unreachable_endpoint_fails_the_job_and_a_rerun_resumes(
     harness: Harness, bucket_archive: str, s3_proxy: s3_server.EndpointProxy
 ) -> None:
-    spec = bucket_spec(bucket_archive, bucket_archive.replace("/lidar/kitti", "/labels/unreachable"), max_retries=1)
-    outage = Outage(spec, s3_proxy, seconds=45.0)  # longer than every retry
+    store = bucket_archive.replace("/lidar/kitti", "/labels/unreachable")
+    spec = bucket_spec(bucket_archive, store, max_retries=0, retry_deadline_s=3.0)
+    outage = Outage(spec, s3_proxy, seconds=40.0)  # longer than every retry deadline and its last backoff
     first = harness.run("none", spec, "job-s3-unreachable")
     before = outage.result()
     assert first["report"]["state"] == "failed"
     error = first["report"]["error"]
     bucket = bucket_archive.split("/")[2]
-    assert "ObjectStoreUnavailableError" in error and "failed 3 times" in error and f"s3://{bucket}/" in error, error
+    assert "ObjectStoreUnavailableError" in error and "retry deadline 1 s" in error, error
+    assert f"s3://{bucket}/" in error, error
     rerun = harness.run("none", spec, "job-s3-unreachable")  # the same job again, the endpoint back
     assert rerun["report"]["resumed_shards"] >= len(before["committed"])
     check_exactly_once_and_no_relabel(spec, rerun | {"before": before})
