@@ -353,13 +353,23 @@ def rows_problem(store: str, reference: dict[str, dict[str, Any]], deterministic
         if row["status"] != want["status"]:
             return f"{row['pair_id']}: status {row['status']} (reference {want['status']})"
         got_t, want_t = np.reshape(row["T_target_source"], (4, 4)), np.reshape(want["T_target_source"], (4, 4))
-        if np.abs(got_t[:3, :3] - want_t[:3, :3]).max() > POSE_TOLERANCE[0] or (
-            np.abs(got_t[:3, 3] - want_t[:3, 3]).max() > POSE_TOLERANCE[1]
+        rotation, translation = POSE_TOLERANCE  # a labeler without a pose stores NaN: equal to NaN here
+        if not (
+            np.allclose(got_t[:3, :3], want_t[:3, :3], rtol=0, atol=rotation, equal_nan=True)
+            and np.allclose(got_t[:3, 3], want_t[:3, 3], rtol=0, atol=translation, equal_nan=True)
         ):
             return f"{row['pair_id']}: pose differs from the reference"
-        if deterministic and any(row[c] != want[c] for c in LABEL_COLUMNS):
-            return f"{row['pair_id']}: labels differ from the reference"
+        differ = [c for c in LABEL_COLUMNS if not same_values(row[c], want[c])]
+        if deterministic and differ:
+            return f"{row['pair_id']}: {', '.join(differ)} differ from the reference"
     return ""
+
+
+def same_values(a: Any, b: Any) -> bool:
+    """Equal, NaN equal to NaN (numbers and lists of numbers), else ``==``."""
+    if isinstance(a, str) or isinstance(b, str):
+        return bool(a == b)
+    return bool(np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float), equal_nan=True))
 
 
 def orphans(store: str) -> list[str]:
