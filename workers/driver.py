@@ -50,7 +50,6 @@ log = logging.getLogger(__name__)
 IN_FLIGHT_PER_ACTOR = 2  # shards queued on one actor: one running, one ready to start
 BACKOFF_BASE_S = 0.5  # first retry of a shard after about this long, then doubling (with jitter)
 BACKOFF_MAX_S = 30.0
-REPLACEMENTS_PER_SLOT = 8  # actor replacements per pool slot (beyond max_retries) before the job fails
 ACTOR_START_TIMEOUT_S = 600.0  # no actor ready for this long (nothing schedulable) fails the job
 POLL_S = 0.5  # how often the driver checks cancellation while waiting
 MAX_ERROR_CHARS = 2000
@@ -162,6 +161,7 @@ class _JobRun:
         # running sums over ``committed`` and ``failed``, so a progress update costs the same at any job size
         self.rows_done = self.rows_failed = self.pairs_lost = 0
         self.retries: dict[int, int] = {}
+        self.replaced_since_commit = 0  # actor replacements since a shard last committed
         self.first_failure: dict[int, float] = {}  # shard -> monotonic time of its first transient failure
         self.next_attempt: dict[int, int] = {}
         self.queue: deque[int] = deque()
@@ -331,16 +331,21 @@ class _JobRun:
         return _Slot(index, generation, name, handle, handle.ready.remote())
 
     def replace(self, index: int, generation: int, reason: str) -> None:
-        """Swap a dead actor for a new one (once per death); its queued shards fail and are retried."""
+        """Swap a dead actor for a new one (once per death); its queued shards fail and are retried. Actors that keep
+        dying with no shard committed in between fail the job; deaths spread over a long job's progress do not."""
         import ray
 
         slot = self.slots[index]
         if slot.generation != generation:
             return  # replaced already
         self.report.replaced_actors += 1
-        limit = len(self.slots) * (self.spec.max_retries + REPLACEMENTS_PER_SLOT)
-        if self.report.replaced_actors > limit:
-            raise _FatalJobError(f"labeler actors keep dying ({self.report.replaced_actors} replaced): {reason}")
+        self.replaced_since_commit += 1
+        limit = len(self.slots) * (self.spec.max_retries + 2)
+        if self.replaced_since_commit > limit:
+            raise _FatalJobError(
+                f"labeler actors keep dying ({self.replaced_since_commit} replaced since a shard last committed, "
+                f"{self.report.replaced_actors} in all): {reason}"
+            )
         log.warning("job %s: replacing labeler actor %s: %s", self.job_id, slot.name, _short(reason, 300))
         try:
             ray.kill(slot.handle, no_restart=True)
@@ -445,6 +450,7 @@ class _JobRun:
             self.rows_done -= previous[0]
             self.rows_failed -= previous[1]
         self.committed[shard] = (record.rows, record.n_failed)  # not the record: the driver's memory stays small
+        self.replaced_since_commit = 0
         self.rows_done += record.rows
         self.rows_failed += record.n_failed
 

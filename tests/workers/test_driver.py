@@ -152,3 +152,28 @@ def test_a_job_counts_the_published_pairs_below_its_confidence_threshold(
     # the same spec without a threshold counts nothing (None, not 0: it was not asked)
     again = run_job(spec.model_copy(update={"min_confidence": 0.0}), "job-confidence-off")
     assert again.state == "succeeded" and again.pairs_below_confidence is None
+
+
+def test_actor_deaths_fail_a_job_only_while_no_shard_commits_between_them(spec_factory: Callable[..., JobSpec]) -> None:
+    """A long job meets an actor death now and then (a node lost, an actor killed): that is no reason to fail it.
+    The job fails when actors keep dying with nothing committed in between (2 * (max_retries + 2) for 2 slots)."""
+    from schemas.label_store import CommitRecord
+    from workers.driver import _FatalJobError, _JobRun
+
+    run = _JobRun(spec_factory(max_retries=0), "job-deaths", None, lambda: False, 2)
+    run.slots = [run.new_slot(0, 0), run.new_slot(1, 0)]
+    try:
+        for shard in range(12):  # 12 deaths in all, each followed by a commit: more than any count per job allowed
+            run.replace(shard % 2, run.slots[shard % 2].generation, "killed")
+            record = CommitRecord(
+                epoch=0, shard=shard, attempt=0, file=f"part-{shard}.parquet", rows=1, row_groups=1,
+                n_ok=1, n_failed=0, n_labels=1, bytes=1, job_id="job-deaths",
+            )  # fmt: skip
+            run.commit(shard, record)
+        assert run.report.replaced_actors == 12
+        for death in range(4):  # the limit: deaths with no commit in between
+            run.replace(death % 2, run.slots[death % 2].generation, "killed")
+        with pytest.raises(_FatalJobError, match=r"keep dying \(5 replaced since a shard last committed, 17 in all\)"):
+            run.replace(0, run.slots[0].generation, "killed")
+    finally:
+        run.stop_actors()
