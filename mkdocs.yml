@@ -57,6 +57,7 @@ nav:
       - The scan cache: guides/scan-cache.md
       - Train a student: guides/training.md
       - At archive scale: guides/scale.md
+      - Faults it survives: guides/faults.md
   - Concepts:
       - The method as implemented: concepts/method.md
       - Architecture and data flow: concepts/architecture.md
