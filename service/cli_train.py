@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from service.cli_common import (
+    EXIT_FAILED_ROWS,
     DatasetOpt,
     DeviceOpt,
     LabelerOpt,
@@ -93,7 +94,10 @@ def train(
     gpus_per_worker: Annotated[float, typer.Option(min=0.0, help="GPUs per Ray student rank")] = 0.0,
     folder: dict[str, Any] | None = None,
 ) -> None:
-    """Train a student FCGF without poses: teacher labels -> store -> student -> EMA teacher, epoch by epoch."""
+    """Train a student FCGF without poses: teacher labels -> store -> student -> EMA teacher, epoch by epoch.
+
+    Exit codes: 0 every labeled pair ok, 3 the loop finished with failed labels, 1 a labeling job failed, 2 bad input.
+    """
     from pydantic import ValidationError
 
     from pipeline.fcgf import SMALL_FCGF, FCGFConfig
@@ -147,6 +151,23 @@ def train(
     )
     records = run_training(run)
     evaluate_run(spec, out, records, eval_pairs_per_bin, protocol, device, seed)
+    failed = failed_rows_line(records, spec.store)
+    if failed:
+        typer.echo(failed)
+        raise typer.Exit(EXIT_FAILED_ROWS)
+
+
+def failed_rows_line(records: list[EpochRecord], store: str) -> str | None:
+    """The loop's failed labels in one line (exit code 3 follows), or None when every labeled pair was ok."""
+    failed = {r.epoch: r.pairs - r.pairs_ok for r in records if r.pairs_ok < r.pairs}
+    if not failed:
+        return None
+    epochs = ", ".join(f"epoch {epoch}: {count}" for epoch, count in failed.items())
+    first = next(iter(failed))
+    return (
+        f"{sum(failed.values())} of {sum(r.pairs for r in records)} labeled pairs failed ({epochs}); "
+        f"their reasons: caesar store stats {store} --epoch {first}"
+    )
 
 
 @dataclass(frozen=True)

@@ -196,3 +196,18 @@ def test_label_pair_refuses_a_bad_scan_id_and_option(synthetic_archive):
         app, ["label-pair", "08/000000", "08/000004", "--root", str(synthetic_archive / "kitti"), "--option", "k=1"]
     )
     assert result.exit_code == 2 and "invalid options" in result.output
+
+
+def test_the_loop_names_its_failed_labels_for_exit_code_3():
+    from dataclasses import replace
+
+    from pipeline.student.loop import EpochRecord
+    from service.cli_train import failed_rows_line
+
+    nan = float("nan")
+    ok = EpochRecord(0, 1, "t0", "copy", False, 8, 8, 0.9, nan, nan, 0.1, 0.0, 0.5, 0.6, 1.0, 2.0)
+    assert failed_rows_line([ok, replace(ok, epoch=1)], "runs/s") is None
+    line = failed_rows_line([ok, replace(ok, epoch=1, pairs_ok=6), replace(ok, epoch=2, pairs_ok=7)], "runs/s")
+    assert line == (
+        "3 of 24 labeled pairs failed (epoch 1: 2, epoch 2: 1); their reasons: caesar store stats runs/s --epoch 1"
+    )
