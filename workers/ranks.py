@@ -24,7 +24,7 @@ import torch
 from pipeline.archives import open_archive
 from pipeline.fcgf import ResUNetBN2C
 from pipeline.segmentation.base import make_segmenter
-from pipeline.student.collectives import init_group
+from pipeline.student.collectives import init_group, leave_group
 from pipeline.student.trainer import StudentConfig, StudentEpochLog, StudentTrainer
 from schemas.jobs import JobSpec
 from workers.actors import job_cache
@@ -114,6 +114,7 @@ def _serve(setup: RankSetup, rank: int, world_size: int, init_method: str, conn:
         conn.send(("ok", worker.state()))
         while (message := conn.recv())[0] == "train":
             conn.send(("ok", worker.train_epoch(*message[1])))
+        leave_group()
     except BaseException:
         conn.send(("error", traceback.format_exc()))
         raise

@@ -32,6 +32,13 @@ def init_group(
     )  # fmt: skip
 
 
+def leave_group() -> None:
+    """Leave the process group before the process ends: a gloo group still alive at exit aborts the process
+    (``terminate called without an active exception``, exit code -6) after its work is done."""
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def collective_device(device: torch.device) -> torch.device:
     """Where the group's tensors travel: the GPU under NCCL, the CPU under gloo."""
     return device if dist.get_backend() == "nccl" else torch.device("cpu")

@@ -63,7 +63,7 @@ def train_rank(
     import torch
 
     from pipeline.segmentation.base import make_segmenter
-    from pipeline.student.collectives import init_group
+    from pipeline.student.collectives import init_group, leave_group
     from pipeline.student.trainer import StudentTrainer
 
     torch.set_num_threads(1)
@@ -73,6 +73,7 @@ def train_rank(
         open_archive("kitti", archive_root), run, CONFIG, segmenter.embedding_dim, "cpu", rank, world
     )
     trainer.train_epoch(0, [tuple(u) for u in units], read_unit, segmenter, use_spd=True, stop_after_steps=steps)
+    leave_group()
 
 
 if __name__ == "__main__":  # a rank run as a script: ARCHIVE RUN UNITS_JSON INIT_METHOD RANK WORLD STEPS
