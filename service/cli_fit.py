@@ -76,10 +76,8 @@ def fit(
     """Train a student FCGF on a label store's committed epochs; best.pt is chosen on the validation split."""
     from pydantic import ValidationError
 
-    from pipeline.fcgf import SMALL_FCGF, FCGFConfig
-    from pipeline.student.spd import SpdConfig
-    from pipeline.student.trainer import STATE_FILE, StudentConfig
-    from pipeline.supervised import AugmentConfig
+    from pipeline.student.trainer import STATE_FILE
+    from service.cli_train import student_recipe
     from workers.fit import FIT_STATE, FitConfig, FitInputError, StoreFit, check_epoch, describe, follow_plan
     from workers.ranks import RankSetup, start_ranks
 
@@ -89,14 +87,8 @@ def fit(
     try:
         config = FitConfig(
             store=labels.uri,
-            student=StudentConfig(
-                fcgf=SMALL_FCGF if small else FCGFConfig(),
-                spd=SpdConfig(enabled=spd),
-                augment=AugmentConfig(max_yaw_deg=max_yaw_deg),
-                batch_size=batch_size,
-                checkpoint_every=checkpoint_every,
-                seed=seed,
-                min_confidence=min_confidence,
+            student=student_recipe(
+                small, spd, max_yaw_deg, seed, min_confidence, batch_size=batch_size, checkpoint_every=checkpoint_every
             ),
             passes=passes,
             ema_decay=ema_decay,

@@ -26,6 +26,7 @@ from service.cli_common import (
 
 if TYPE_CHECKING:
     from pipeline.student.loop import EpochRecord, LoopConfig, UnsupervisedLoop
+    from pipeline.student.trainer import StudentConfig
     from schemas.jobs import JobSpec
 
 
@@ -100,12 +101,8 @@ def train(
     """
     from pydantic import ValidationError
 
-    from pipeline.fcgf import SMALL_FCGF, FCGFConfig
     from pipeline.pairs import EVAL_SAMPLERS
     from pipeline.student.loop import LoopConfig
-    from pipeline.student.spd import SpdConfig
-    from pipeline.student.trainer import StudentConfig
-    from pipeline.supervised import AugmentConfig
     from schemas.jobs import ArchiveOptions, JobSpec, PairSelection, SegmenterSpec, TeacherSpec
 
     if eval_sampler not in EVAL_SAMPLERS:
@@ -115,13 +112,7 @@ def train(
         config = LoopConfig(
             epochs=epochs,
             i_end=i_end,
-            student=StudentConfig(
-                fcgf=SMALL_FCGF if small else FCGFConfig(),
-                spd=SpdConfig(enabled=spd),
-                augment=AugmentConfig(max_yaw_deg=max_yaw_deg),
-                seed=seed,
-                min_confidence=min_confidence,
-            ),
+            student=student_recipe(small, spd, max_yaw_deg, seed, min_confidence),
             run_name=f"{out.name}-{labeler}",
             passes=passes,
             overlap=overlap,
@@ -155,6 +146,25 @@ def train(
     if failed:
         typer.echo(failed)
         raise typer.Exit(EXIT_FAILED_ROWS)
+
+
+def student_recipe(
+    small: bool, spd: bool, max_yaw_deg: float, seed: int, min_confidence: float, **fields: Any
+) -> StudentConfig:
+    """The student's config from the recipe options ``caesar train`` and ``caesar fit`` share (plus ``fields``)."""
+    from pipeline.fcgf import SMALL_FCGF, FCGFConfig
+    from pipeline.student.spd import SpdConfig
+    from pipeline.student.trainer import StudentConfig
+    from pipeline.supervised import AugmentConfig
+
+    return StudentConfig(
+        fcgf=SMALL_FCGF if small else FCGFConfig(),
+        spd=SpdConfig(enabled=spd),
+        augment=AugmentConfig(max_yaw_deg=max_yaw_deg),
+        seed=seed,
+        min_confidence=min_confidence,
+        **fields,
+    )
 
 
 def failed_rows_line(records: list[EpochRecord], store: str) -> str | None:
